@@ -1,0 +1,106 @@
+"""StreamMOS-V, the paper's configuration, for SemanticKITTI on a GPU (SPEC sections 1-8).
+
+    python train.py --stage 1 --config configs/streammos_v.py --config.data.root=/path/to/SemanticKITTI
+    python train.py --stage 2 --config configs/streammos_v.py --config.data.root=/path/to/SemanticKITTI
+    python evaluate.py --checkpoint ckpt/
+
+Expected (paper, SemanticKITTI val 08): moving IoU 78.3 (V), 81.6 (VI*). Not reproduced here:
+real SemanticKITTI is not available on the development machine.
+"""
+import ml_collections
+
+
+def get_config() -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.name = "streammos_v"
+  c.seed = 0
+
+  # Geometry shared by the data layer and the network.
+  c.grid = ml_collections.ConfigDict()
+  c.grid.crop_min = (-50.0, -50.0, -4.0)
+  c.grid.crop_max = (50.0, 50.0, 2.0)
+  c.grid.bev_size = 512            # full-resolution BEV grid (rows follow x, columns follow y)
+  c.sensor = ml_collections.ConfigDict()
+  c.sensor.fov_up_deg = 3.0        # range-view projection (HDL-64E as in the released code)
+  c.sensor.fov_down_deg = -25.0
+  c.sensor.rv_height = 64          # full-resolution range image; the network uses /2 and /4
+  c.sensor.rv_width = 2048
+
+  c.data = ml_collections.ConfigDict()
+  c.data.root = "data/synthetic"
+  c.data.synthetic_preset = "hdl64"   # used only when root is missing and is the default synthetic root
+  c.data.train_sequences = ["00", "01", "02", "03", "04", "05", "06", "07", "09", "10"]
+  c.data.val_sequences = ["08"]
+  c.data.test_sequences = [f"{i:02d}" for i in range(11, 22)]
+  c.data.num_past_frames = 2        # N; the network sees N + 1 frames
+  c.data.points_per_frame = 130_000 # training resample size V
+  c.data.eval_points = 160_000      # evaluation pad size
+  c.data.run_length = 3             # T windows per training sample (memory streamed through them)
+  c.data.num_workers = 4
+  c.data.prefetch = 4
+  c.data.augment = ml_collections.ConfigDict()
+  c.data.augment.enabled = True
+  c.data.augment.jitter_std = 0.01
+  c.data.augment.shift = (3.0, 3.0, 0.4)
+  c.data.augment.scale = (0.95, 1.05)
+  c.data.augment.flip_p = 0.5
+  c.data.augment.yaw_deg = 180.0
+  c.data.augment.copy_paste_max = 20  # 0 disables copy-paste
+  c.data.augment.copy_paste_frame_dt = 0.1
+
+  c.model = ml_collections.ConfigDict()
+  c.model.point_channels = 64
+  c.model.widths = (32, 64, 128)      # MVE layer 1, MVE layer 2, BEV layer 3
+  c.model.views = "series"            # series | parallel | bev | rv
+  c.model.acb = True
+  c.model.acb_kernels = ((7, 3), (5, 3))
+  c.model.fusion = "deform"           # none | add | concat | cross_attn | deform
+  c.model.fusion_layers = 2
+  c.model.heads = 4
+  c.model.sample_points = 4
+  c.model.ffn = 512
+  c.model.decoder = (128, 64)
+  c.model.head_hidden = (96, 64)
+  c.model.dropout = 0.2
+  c.model.head2 = False               # movable head; stage 2 turns it on
+  c.model.dtype = "float32"
+
+  c.train = ml_collections.ConfigDict()
+  c.train.batch_size = 6
+  c.train.epochs = 48
+  c.train.lr = 0.02
+  c.train.momentum = 0.9
+  c.train.nesterov = True
+  c.train.weight_decay = 1e-3
+  c.train.warmup_fraction = 0.01
+  c.train.decay_every_epochs = 10
+  c.train.decay_factor = 0.1
+  c.train.loss = "ohem"               # ohem | weighted_ce (both + 3 x Lovasz)
+  c.train.lovasz_weight = 3.0
+  c.train.ohem_top = 0.2
+  c.train.ohem_weight = 4.0
+  c.train.aux_weight = 1.0 / 3.0
+  c.train.max_steps = -1              # >0 caps the number of steps (smoke runs)
+  c.train.log_every = 20
+  c.train.checkpoint_every = 500
+  c.train.eval_every_epochs = 1
+  c.train.val_frames = -1             # frames of the val split used for the in-training IoU (-1: all)
+  c.train.keep_checkpoints = 2
+
+  c.stage2 = ml_collections.ConfigDict()
+  c.stage2.epochs = 10
+  c.stage2.batch_size = 8
+  c.stage2.decay_every_epochs = 2
+
+  c.eval = ml_collections.ConfigDict()
+  c.eval.split = "val"
+  c.eval.tta = False
+  c.eval.memory_frames = 8            # M, long-term voting window
+  c.eval.memory_stores = "raw"        # raw | refined
+  c.eval.voxel_size = (100.0 / 512, 100.0 / 512, 0.2)
+  c.eval.dbscan_eps = 0.3
+  c.eval.dbscan_min_samples = 5
+  c.eval.min_cluster_points = 30
+  c.eval.box_bottom_raise = 0.2
+  c.eval.reset_memory_every = -1      # >0 resets the feature memory every k frames (memory probes)
+  return c
