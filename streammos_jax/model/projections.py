@@ -1,0 +1,122 @@
+"""Point <-> grid projections (SPEC 3), written once and used by every view.
+
+Continuous grid coordinates. A grid of H x W cells is addressed by continuous (row, col)
+coordinates in cell units: cell (i, j) covers [i, i+1) x [j, j+1) and its *centre* is at
+(i + 0.5, j + 0.5). The discrete cell of a point is floor(coord) (used by the scatters, P2B /
+P2R); bilinear interpolation (B2P / R2P) treats each cell's value as sitting at its centre and
+interpolates between the four centres around the point (PyTorch `grid_sample` with
+`align_corners=False`). Neighbours outside the grid contribute zero (`padding_mode='zeros'`),
+so a point within half a cell of the border gets a partly zero-weighted sample, and a point
+further than one cell outside gets 0.
+
+Coordinates scale with resolution: the coordinate on a grid downsampled by s is coord / s,
+because both the cell edges and the centres scale (cell i at /s covers cells [s*i, s*(i+1)) of
+the full grid).
+"""
+from __future__ import annotations
+
+import math
+from typing import Tuple
+
+import jax
+import jax.numpy as jnp
+
+
+def bev_coords(xyz_Px3: jax.Array, grid, size: int) -> jax.Array:
+  """Continuous BEV (row, col) of points on a size x size grid over the crop.
+
+  Rows follow x and columns follow y [code]; `grid` holds `crop_min`, `crop_max` (x, y, z).
+  Returns [..., 2] float32 in cell units (see module docstring).
+  """
+  lo = jnp.asarray(grid.crop_min[:2], jnp.float32)
+  hi = jnp.asarray(grid.crop_max[:2], jnp.float32)
+  return (xyz_Px3[..., :2] - lo) / (hi - lo) * size
+
+
+def rv_coords(xyz_Px3: jax.Array, sensor, h: int, w: int) -> jax.Array:
+  """Continuous range-view (row, col) on an h x w range image (SPEC 3).
+
+  row = (fov_up - asin(z / r)) / (fov / h), col = (pi - atan2(x, y)) / (2 pi / w), with
+  atan2(x, y) exactly as the released code writes it; fov = fov_up - fov_down from `sensor`
+  (degrees), so a narrow-FOV sensor (Livox) is only a config change. Points above/below the FOV
+  get rows outside [0, h) and are dropped by the scatters.
+  """
+  x, y, z = xyz_Px3[..., 0], xyz_Px3[..., 1], xyz_Px3[..., 2]
+  r = jnp.maximum(jnp.sqrt(x * x + y * y + z * z), 1e-6)
+  fov_up = math.radians(sensor.fov_up_deg)
+  fov = fov_up - math.radians(sensor.fov_down_deg)
+  row = (fov_up - jnp.arcsin(jnp.clip(z / r, -1.0, 1.0))) / (fov / h)
+  col = (jnp.pi - jnp.arctan2(x, y)) / (2.0 * jnp.pi / w)
+  return jnp.stack([row, col], axis=-1)
+
+
+def cell_index(coords_Px2: jax.Array, valid_P: jax.Array, h: int, w: int) -> jax.Array:
+  """Flat cell index row * w + col of floor(coords); -1 where invalid or outside the grid."""
+  ij = jnp.floor(coords_Px2).astype(jnp.int32)
+  inside = (ij[..., 0] >= 0) & (ij[..., 0] < h) & (ij[..., 1] >= 0) & (ij[..., 1] < w)
+  ok = inside & valid_P
+  return jnp.where(ok, ij[..., 0] * w + ij[..., 1], -1)
+
+
+def scatter_max(feats_PxC: jax.Array, cell_P: jax.Array, valid_P: jax.Array,
+                num_cells: int) -> jax.Array:
+  """P2B / P2R: per-cell max over the points in it -> [num_cells, C]; empty cells are 0.
+
+  Points with valid_P False or cell_P outside [0, num_cells) are dropped (routed to a spare
+  segment that is discarded), so padding never touches the grid even when features are negative.
+  """
+  ok = valid_P & (cell_P >= 0) & (cell_P < num_cells)
+  seg = jnp.where(ok, cell_P, num_cells)
+  out = jax.ops.segment_max(feats_PxC, seg, num_segments=num_cells + 1)[:num_cells]
+  return jnp.where(jnp.isneginf(out), jnp.zeros((), out.dtype), out)
+
+
+def bilinear_corners(coords_Px2: jax.Array, h: int, w: int
+                     ) -> Tuple[jax.Array, jax.Array]:
+  """The four bilinear taps of continuous coords on an h x w grid.
+
+  Returns (flat_idx [..., 4] int32 clamped into range, weight [..., 4]) where the weight of a tap
+  outside the grid is 0 (zero padding). Cell centres at i + 0.5 (module docstring).
+  """
+  u = coords_Px2 - 0.5
+  i0f = jnp.floor(u)
+  fr = u - i0f
+  i0 = i0f.astype(jnp.int32)
+  rows = jnp.stack([i0[..., 0], i0[..., 0], i0[..., 0] + 1, i0[..., 0] + 1], axis=-1)
+  cols = jnp.stack([i0[..., 1], i0[..., 1] + 1, i0[..., 1], i0[..., 1] + 1], axis=-1)
+  wr0, wc0 = 1.0 - fr[..., 0], 1.0 - fr[..., 1]
+  wr1, wc1 = fr[..., 0], fr[..., 1]
+  wts = jnp.stack([wr0 * wc0, wr0 * wc1, wr1 * wc0, wr1 * wc1], axis=-1)
+  inside = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+  wts = jnp.where(inside, wts, 0.0)
+  idx = jnp.clip(rows, 0, h - 1) * w + jnp.clip(cols, 0, w - 1)
+  return idx, wts
+
+
+def bilinear_gather(grid_HxWxC: jax.Array, coords_Px2: jax.Array) -> jax.Array:
+  """B2P / R2P: bilinear interpolation of a grid at continuous coords -> [P, C].
+
+  Zero outside the grid (see module docstring). Callers zero invalid points themselves if needed
+  (they are excluded from every scatter anyway).
+  """
+  h, w, c = grid_HxWxC.shape
+  idx_Px4, wts_Px4 = bilinear_corners(coords_Px2, h, w)
+  flat_HWxC = grid_HxWxC.reshape(h * w, c)
+  taps_Px4xC = jnp.take(flat_HWxC, idx_Px4, axis=0, mode="clip")
+  return jnp.einsum("pkc,pk->pc", taps_Px4xC, wts_Px4.astype(grid_HxWxC.dtype))
+
+
+def scatter_to_grid(feats_BxPxC: jax.Array, coords_BxPx2: jax.Array, valid_BxP: jax.Array,
+                    h: int, w: int) -> jax.Array:
+  """Batched P2B / P2R: -> [B, h, w, C] (one segment_max over the batch with cell offsets)."""
+  b, p, c = feats_BxPxC.shape
+  cell_BxP = cell_index(coords_BxPx2, valid_BxP, h, w)
+  offs = (jnp.arange(b, dtype=jnp.int32) * (h * w))[:, None]
+  flat_cell = jnp.where(cell_BxP >= 0, cell_BxP + offs, -1).reshape(b * p)
+  out = scatter_max(feats_BxPxC.reshape(b * p, c), flat_cell, flat_cell >= 0, b * h * w)
+  return out.reshape(b, h, w, c)
+
+
+def gather_from_grid(grid_BxHxWxC: jax.Array, coords_BxPx2: jax.Array) -> jax.Array:
+  """Batched B2P / R2P: -> [B, P, C]."""
+  return jax.vmap(bilinear_gather)(grid_BxHxWxC, coords_BxPx2)

@@ -1,0 +1,139 @@
+"""Training of one stage: data, state, resume, the loop, validation, checkpoints, metrics."""
+from __future__ import annotations
+
+import math
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from streammos_jax.data.dataset import SemanticKittiSequences
+from streammos_jax.data.loader import TrainLoader
+from streammos_jax.training import checkpoint as ckpt_lib
+from streammos_jax.training import optim
+from streammos_jax.training.logging_utils import MetricWriter
+from streammos_jax.training.train_step import (create_state, data_mesh, jit_train_step, make_train_step,
+                                               put_batch, stage_config)
+
+
+class TrainingError(RuntimeError):
+  """Training cannot go on (non-finite loss, missing stage-1 checkpoint, ...)."""
+
+
+def _plan(config, steps_per_epoch: int) -> int:
+  total = config.train.epochs * steps_per_epoch
+  if config.train.max_steps > 0:
+    total = min(total, config.train.max_steps)
+  return int(total)
+
+
+def load_stage1_into(state, workdir: str):
+  """Stage 2 starts from the stage-1 best (else latest) checkpoint: every stage-1 leaf is copied."""
+  try:
+    stage, step_dir = ckpt_lib.find_stage_dir(workdir, prefer_stage=1)
+  except ckpt_lib.CheckpointError:
+    raise TrainingError(f"{os.path.join(workdir, 'stage1')}: no stage-1 checkpoint; run "
+                        f"`python train.py --stage 1 --workdir {workdir}` first") from None
+  raw, _ = ckpt_lib.restore_raw(step_dir)
+
+  def merge(new, old, path=""):
+    if isinstance(new, dict):
+      return {k: (merge(v, old[k], f"{path}/{k}") if k in old else v) for k, v in new.items()}
+    if tuple(np.shape(old)) != tuple(new.shape):
+      raise TrainingError(f"{step_dir}: stage-1 parameter {path} has shape {np.shape(old)}, the config "
+                          f"wants {tuple(new.shape)} (checkpoint from another config?)")
+    return jnp.asarray(old, new.dtype)
+
+  params = merge(jax.device_get(state.params), raw["params"])
+  batch_stats = merge(jax.device_get(state.batch_stats), raw.get("batch_stats", {}))
+  return state.replace(params=params, batch_stats=batch_stats), step_dir
+
+
+def validation_iou(config, params, batch_stats, dataset, max_frames: int) -> float:
+  """Moving IoU of the raw network on the validation frames (streamed, memory carried)."""
+  from streammos_jax.evaluation.inference import stream_predictions
+  from streammos_jax.evaluation.metric import confusion, moving_iou
+  conf = np.zeros((3, 3), np.int64)
+  for res in stream_predictions(config, {"params": params, "batch_stats": batch_stats}, dataset,
+                                max_frames=max_frames):
+    conf += confusion(res.raw_N, res.truth_N)
+  return float(moving_iou(conf))
+
+
+def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
+  """Trains one stage into `workdir`, resuming from its latest checkpoint when one exists."""
+  config = stage_config(config, stage)
+  ckpt_lib.write_config(workdir, config if stage == 1 else config)
+  train_ds = SemanticKittiSequences(config.data.root, list(config.data.train_sequences), config)
+  val_ds = SemanticKittiSequences(config.data.root, list(config.data.val_sequences), config)
+  loader_probe = TrainLoader(train_ds, config.train.batch_size, seed=config.seed, start_step=0,
+                             num_workers=config.data.num_workers, prefetch=config.data.prefetch)
+  steps_per_epoch = loader_probe.steps_per_epoch
+  loader_probe.close()
+  total_steps = _plan(config, steps_per_epoch)
+  schedule = optim.lr_schedule(config.train.lr, total_steps, steps_per_epoch, config.train.warmup_fraction,
+                               config.train.decay_every_epochs, config.train.decay_factor)
+  state, tx = create_state(config, stage, schedule, jax.random.PRNGKey(config.seed))
+  ckpts = ckpt_lib.Checkpoints(workdir, stage, keep=config.train.keep_checkpoints)
+  start_step = 0
+  if ckpts.latest_step() is not None:
+    state, meta = ckpts.restore_latest(state)
+    start_step = int(meta["step"])
+  elif stage == 2:
+    state, _ = load_stage1_into(state, workdir)
+  writer = MetricWriter(workdir, stage)
+  mesh = data_mesh()
+  if config.train.batch_size % mesh.size:
+    raise TrainingError(f"train.batch_size={config.train.batch_size} is not divisible by the "
+                        f"{mesh.size} devices")
+  step_fn = jit_train_step(make_train_step(config, stage, tx, schedule), mesh)
+  state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+
+  loader = TrainLoader(train_ds, config.train.batch_size, seed=config.seed, start_step=start_step,
+                       num_workers=config.data.num_workers, prefetch=config.data.prefetch)
+  best_iou, last_iou = -1.0, None
+  bar = tqdm(total=total_steps, initial=start_step, disable=not progress, desc=f"stage {stage}",
+             dynamic_ncols=True)
+  t0, samples, step = time.time(), 0, start_step
+  metrics = None
+  try:
+    batches = iter(loader)
+    while step < total_steps:
+      batch = put_batch(next(batches), mesh)
+      state, metrics = step_fn(state, batch)
+      step += 1
+      samples += config.train.batch_size
+      bar.update(1)
+      is_last = step == total_steps
+      epoch_end = step % steps_per_epoch == 0
+      if step % config.train.log_every == 0 or is_last:
+        host = jax.device_get(metrics)  # the only host sync, every log_every steps
+        if not all(math.isfinite(float(v)) for v in host.values()):
+          raise TrainingError(f"non-finite metrics at step {step}: "
+                              + ", ".join(f"{k}={float(v):.4g}" for k, v in host.items())
+                              + f"; the last good checkpoint is in {ckpts.root}")
+        dt = time.time() - t0
+        host["samples_per_s"] = samples / max(dt, 1e-9)
+        host["data_wait_s"] = loader.wait_seconds
+        writer.write(step, host)
+        bar.set_postfix(loss=f"{float(host['loss']):.3f}", sps=f"{host['samples_per_s']:.2f}")
+      val_due = (epoch_end and (step // steps_per_epoch) % config.train.eval_every_epochs == 0) or is_last
+      if val_due:
+        last_iou = validation_iou(config, state.params, state.batch_stats, val_ds, config.train.val_frames)
+        writer.write(step, {"val_moving_iou": last_iou})
+        bar.write(f"step {step}: validation moving IoU {100 * last_iou:.2f}")
+        best_iou = max(best_iou, last_iou)
+      if val_due or step % config.train.checkpoint_every == 0:
+        ckpts.save(state, {"step": step, "stage": stage, "epoch": step / steps_per_epoch,
+                           "config_name": config.name}, val_iou=last_iou if val_due else None)
+  finally:
+    bar.close()
+    loader.close()
+    writer.close()
+    ckpts.close()
+  return {"stage": stage, "steps": step, "val_moving_iou": last_iou, "best_val_moving_iou": best_iou,
+          "wall_s": time.time() - t0, "data_wait_s": loader.wait_seconds,
+          "final_metrics": {k: float(v) for k, v in jax.device_get(metrics).items()} if metrics else {}}
