@@ -25,7 +25,7 @@ def get_config():
   c.data.val_sequences = ["04"]
   c.data.test_sequences = ["05"]
   c.data.points_per_frame = 12_000
-  c.data.eval_points = 24_000
+  c.data.eval_points = 32_768         # a 32 x 1024 sensor returns at most 32,768 points
   c.data.num_workers = 2
   c.data.augment.copy_paste_max = 6
   c.model.point_channels = 32

@@ -6,12 +6,16 @@ import os
 import sys
 
 
+class ConfigError(ValueError):
+  """A bad config override or value."""
+
+
 def user_errors() -> tuple[type, ...]:
   """Exceptions that mean bad input: printed as one line, never a traceback."""
   from streammos_jax.data.kitti_io import DataError
   from streammos_jax.training.checkpoint import CheckpointError
   from streammos_jax.training.train_loop import TrainingError
-  return (DataError, CheckpointError, TrainingError, FileNotFoundError)
+  return (DataError, CheckpointError, TrainingError, ConfigError, FileNotFoundError)
 
 
 def run_absl(run, main) -> int:
@@ -64,4 +68,64 @@ def run_train(config, workdir: str, stage: int, progress: bool) -> int:
   except user_errors() as e:
     return _fail(f"error: {e}")
   print(json.dumps(summary))
+  return 0
+
+
+def apply_overrides(config, pairs: list[str]):
+  """`key.sub=value` strings applied to a ConfigDict; values parsed as Python literals when they can be."""
+  import ast
+  for pair in pairs:
+    if "=" not in pair:
+      raise ConfigError(f"--set {pair}: expected KEY=VALUE")
+    key, value = pair.split("=", 1)
+    node = config
+    parts = key.split(".")
+    for p in parts[:-1]:
+      if p not in node:
+        raise ConfigError(f"--set {pair}: unknown config key '{key}'")
+      node = node[p]
+    if parts[-1] not in node:
+      raise ConfigError(f"--set {pair}: unknown config key '{key}'")
+    try:
+      parsed = ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+      parsed = value
+    with config.unlocked() if hasattr(config, "unlocked") else _nullcontext():
+      node[parts[-1]] = parsed
+  return config
+
+
+class _nullcontext:
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *a):
+    return False
+
+
+def run_evaluate(args) -> int:
+  """evaluate.py's body: load, stream, vote, score, write; one-line errors for bad input."""
+  try:
+    from streammos_jax.data.dataset import SemanticKittiSequences
+    from streammos_jax.evaluation.checkpoint_loading import load_model
+    from streammos_jax.evaluation.run import evaluate, format_table, json_line
+    config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage)
+    apply_overrides(config, args.set)
+    root = args.data_root or config.data.root
+    if args.sequences:
+      seqs = [s.strip() for s in args.sequences.split(",") if s.strip()]
+    else:
+      split = args.split or config.eval.split
+      seqs = list(config.data[f"{split}_sequences"])
+    if not args.data_root:
+      ensure_data(config)
+    dataset = SemanticKittiSequences(root, seqs, config)
+    result = evaluate(config, variables, dataset, tta=args.tta, out_dir=args.out, render_dir=args.render,
+                      max_frames=args.max_frames, progress=not args.no_progress)
+  except user_errors() as e:
+    return _fail(f"error: {e}")
+  result.update({"checkpoint": step_dir, "stage": stage, "data_root": root, "sequences": seqs})
+  print(f"checkpoint {step_dir} (stage {stage}); data {root}, sequences {','.join(seqs)}")
+  print(format_table(result))
+  print(json_line(result))
   return 0

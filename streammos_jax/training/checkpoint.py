@@ -3,7 +3,8 @@
 Layout of a workdir (for one stage):
   <workdir>/stage{N}/latest/<step>/   periodic saves and the final step (resume reads these)
   <workdir>/stage{N}/best/<step>/     the single best checkpoint by validation moving IoU
-  <workdir>/config.json               the config of the run, as JSON
+  <workdir>/stage{N}/config.json      the config of that stage's run, as JSON
+  <workdir>/config.json               the config of the newest run (a copy)
 """
 from __future__ import annotations
 
@@ -97,16 +98,20 @@ def restore_raw(step_dir: str) -> tuple[dict, dict]:
   return state, out.meta
 
 
-def write_config(workdir: str, config) -> None:
-  os.makedirs(workdir, exist_ok=True)
-  with open(os.path.join(workdir, "config.json"), "w") as f:
-    f.write(config.to_json_best_effort(indent=2))
+def write_config(workdir: str, config, stage: int) -> None:
+  text = config.to_json_best_effort(indent=2)
+  for d in (os.path.join(workdir, f"stage{stage}"), workdir):
+    os.makedirs(d, exist_ok=True)
+    with open(os.path.join(d, "config.json"), "w") as f:
+      f.write(text)
 
 
-def read_config(workdir: str):
-  """The ConfigDict saved next to a checkpoint."""
+def read_config(workdir: str, stage: int | None = None):
+  """The ConfigDict saved next to a checkpoint (that stage's, else the workdir's)."""
   import ml_collections
   path = os.path.join(workdir, "config.json")
+  if stage is not None and os.path.isfile(os.path.join(workdir, f"stage{stage}", "config.json")):
+    path = os.path.join(workdir, f"stage{stage}", "config.json")
   if not os.path.isfile(path):
     raise CheckpointError(f"{path}: missing (is {workdir} a workdir written by train.py?)")
   try:

@@ -66,7 +66,7 @@ def validation_iou(config, params, batch_stats, dataset, max_frames: int) -> flo
 def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
   """Trains one stage into `workdir`, resuming from its latest checkpoint when one exists."""
   config = stage_config(config, stage)
-  ckpt_lib.write_config(workdir, config if stage == 1 else config)
+  ckpt_lib.write_config(workdir, config, stage)
   train_ds = SemanticKittiSequences(config.data.root, list(config.data.train_sequences), config)
   val_ds = SemanticKittiSequences(config.data.root, list(config.data.val_sequences), config)
   loader_probe = TrainLoader(train_ds, config.train.batch_size, seed=config.seed, start_step=0,

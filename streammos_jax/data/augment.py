@@ -1,0 +1,298 @@
+"""Training augmentation (SPEC 6): one geometric draw per sample, and copy-paste of objects.
+
+The geometric draw (yaw, flips, scale, shift) is one 4x4 matrix applied to every frame of every
+window of a sample in that window's current coordinates, plus per-point jitter. Copy-paste takes
+object instances from a bank built from the training sequences, places them at free ground
+positions of the run's newest frame with a speed v, and draws them into every frame of the run
+(in frame n before the newest, shifted by -v * n * dt), removing the background points they
+occlude (range-view pixel test from that frame's sensor origin).
+"""
+from __future__ import annotations
+
+import dataclasses
+import threading
+
+import numpy as np
+from scipy import ndimage
+
+from streammos_jax.data import label_maps
+
+GROUND_IDS = (40, 44, 48, 49, 60, 72)
+VEHICLE_IDS = (10, 13, 16, 18, 20)
+TWO_WHEELER_IDS = (11, 15, 31, 32)
+MAX_SPEED = {"vehicle": 12.0, "two_wheeler": 7.0, "person": 2.5}
+MOVING_MIN_SPEED = 1.0   # |v| >= 1 m/s: moving
+STATIC_MAX_SPEED = 0.3   # |v| < 0.3 m/s: static; in between: ignored (0)
+STATIC_TO_MOVING = {s: m for m, s in label_maps.MOVING_TO_STATIC.items()}
+
+
+# ----------------------------------------------------------------------------- geometric
+
+@dataclasses.dataclass
+class GeomDraw:
+  """One geometric augmentation: xyz' = M[:3, :3] @ xyz + M[:3, 3], plus per-point jitter."""
+  matrix_4x4: np.ndarray
+  jitter_std: float
+
+
+def identity_draw() -> GeomDraw:
+  return GeomDraw(np.eye(4), 0.0)
+
+
+def draw_geometric(rng: np.random.Generator, aug_cfg) -> GeomDraw:
+  """Draws yaw U(+-yaw_deg), flips (p = flip_p each), scale U(scale), shift U(+-shift)."""
+  yaw = np.deg2rad(rng.uniform(-aug_cfg.yaw_deg, aug_cfg.yaw_deg))
+  c, s = np.cos(yaw), np.sin(yaw)
+  rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+  flip = np.diag([-1.0 if rng.random() < aug_cfg.flip_p else 1.0,
+                  -1.0 if rng.random() < aug_cfg.flip_p else 1.0, 1.0])
+  scale = rng.uniform(aug_cfg.scale[0], aug_cfg.scale[1])
+  shift = rng.uniform(-1.0, 1.0, 3) * np.asarray(aug_cfg.shift, np.float64)
+  m = np.eye(4)
+  m[:3, :3] = scale * flip @ rot
+  m[:3, 3] = shift
+  return GeomDraw(m, float(aug_cfg.jitter_std))
+
+
+def apply_geometric(xyz_Nx3: np.ndarray, draw: GeomDraw, rng: np.random.Generator | None
+                    ) -> np.ndarray:
+  """Applies jitter then the draw's matrix; returns float64 [N, 3]."""
+  xyz = np.asarray(xyz_Nx3, np.float64)
+  if draw.jitter_std > 0 and rng is not None:
+    xyz = xyz + rng.normal(0.0, draw.jitter_std, xyz.shape)
+  return xyz @ draw.matrix_4x4[:3, :3].T + draw.matrix_4x4[:3, 3]
+
+
+def transform(xyz_Nx3: np.ndarray, m_4x4: np.ndarray) -> np.ndarray:
+  """Applies a 4x4 rigid transform to [N, 3] points (float64)."""
+  return np.asarray(xyz_Nx3, np.float64) @ m_4x4[:3, :3].T + m_4x4[:3, 3]
+
+
+# ----------------------------------------------------------------------------- object bank
+
+@dataclasses.dataclass
+class BankObject:
+  """An instance's points, centred in x/y with its lowest point at z = 0."""
+  xyz_Kx3: np.ndarray
+  remission_K: np.ndarray
+  static_id: int      # semantic id of the static class
+  kind: str           # vehicle | two_wheeler | person
+  heading: float      # principal x/y axis angle (rad)
+  radius: float       # x/y half extent (m)
+
+
+def _kind(static_id: int) -> str:
+  if static_id in VEHICLE_IDS:
+    return "vehicle"
+  if static_id in TWO_WHEELER_IDS:
+    return "two_wheeler"
+  return "person"
+
+
+def extract_objects(points_Nx4: np.ndarray, labels_N: np.ndarray, min_points: int
+                    ) -> list[BankObject]:
+  """Objects of the copy-paste classes (instance id > 0) in one labelled scan."""
+  sem = label_maps.semantic(labels_N)
+  inst = label_maps.instance(labels_N)
+  sel = label_maps.COPY_PASTE_LUT[sem] & (inst > 0) & np.all(np.isfinite(points_Nx4), axis=1)
+  out = []
+  if not sel.any():
+    return out
+  keys = sem[sel] * (1 << 16) + inst[sel]
+  idx_sel = np.nonzero(sel)[0]
+  for key in np.unique(keys):
+    idx = idx_sel[keys == key]
+    if idx.size < min_points:
+      continue
+    pts = points_Nx4[idx].astype(np.float64)
+    xyz = pts[:, :3].copy()
+    xyz[:, :2] -= xyz[:, :2].mean(axis=0)
+    xyz[:, 2] -= xyz[:, 2].min()
+    cov = np.cov(xyz[:, :2].T) if idx.size > 2 else np.eye(2)
+    w, v = np.linalg.eigh(cov)
+    heading = float(np.arctan2(v[1, -1], v[0, -1]))
+    sid = int(key >> 16)
+    sid = label_maps.MOVING_TO_STATIC.get(sid, sid)
+    radius = float(np.max(np.linalg.norm(xyz[:, :2], axis=1)))
+    out.append(BankObject(xyz.astype(np.float32), pts[:, 3].astype(np.float32), sid,
+                          _kind(sid), heading, radius))
+  return out
+
+
+class ObjectBank:
+  """Objects from the labelled frames of a dataset (evenly spaced frames, capped size)."""
+
+  def __init__(self, objects: list[BankObject]):
+    self.objects = objects
+
+  def __len__(self) -> int:
+    return len(self.objects)
+
+  @classmethod
+  def build(cls, dataset, max_objects: int = 512, max_frames: int = 64, min_points: int = 20,
+            max_radius: float = 6.0) -> "ObjectBank":
+    labelled = [f for f in dataset.frames if dataset.has_labels(*f)]
+    if not labelled:
+      return cls([])
+    pick = np.unique(np.linspace(0, len(labelled) - 1, min(max_frames, len(labelled)))
+                     .round().astype(int))
+    objects = []
+    for j in pick:
+      seq, idx = labelled[j]
+      objs = extract_objects(dataset.scan(seq, idx), dataset.raw_labels(seq, idx), min_points)
+      objects.extend(o for o in objs if o.radius <= max_radius)
+    if len(objects) > max_objects:
+      keep = np.linspace(0, len(objects) - 1, max_objects).round().astype(int)
+      objects = [objects[k] for k in keep]
+    return cls(objects)
+
+
+class LazyBank:
+  """Builds the bank once, on first use, thread-safely."""
+
+  def __init__(self, dataset):
+    self._dataset = dataset
+    self._bank = None
+    self._lock = threading.Lock()
+
+  def get(self) -> ObjectBank:
+    with self._lock:
+      if self._bank is None:
+        self._bank = ObjectBank.build(self._dataset)
+      return self._bank
+
+
+# ----------------------------------------------------------------------------- placement
+
+@dataclasses.dataclass
+class PastedObject:
+  """An object placed in the reference (newest) frame's sensor coordinates at time 0."""
+  xyz_Kx3: np.ndarray       # float64, placed
+  remission_K: np.ndarray
+  velocity_2: np.ndarray    # m/s in reference x/y
+  mos: int                  # 0 / 1 / 2
+  movable: int              # 2
+
+
+def speed_label(speed: float) -> int:
+  """MOS class from |v|: moving >= 1 m/s, static < 0.3 m/s, ignored (0) between."""
+  if speed >= MOVING_MIN_SPEED:
+    return 2
+  if speed < STATIC_MAX_SPEED:
+    return 1
+  return 0
+
+
+def plan_copy_paste(bank: ObjectBank, ref_xyz_Nx3: np.ndarray, ref_sem_N: np.ndarray | None,
+                    num_objects: int, grid, max_shift: float, rng: np.random.Generator,
+                    cell: float = 0.5, tries: int = 12) -> list[PastedObject]:
+  """Places up to num_objects bank objects at free ground positions of the reference frame.
+
+  A position is free when no obstacle (non-ground) point lies within the object's radius along
+  its path (start and the farthest past position, max_shift = max speed displacement).
+  """
+  if num_objects <= 0 or len(bank) == 0 or ref_xyz_Nx3.shape[0] == 0:
+    return []
+  xyz = ref_xyz_Nx3
+  if ref_sem_N is not None and np.isin(ref_sem_N, GROUND_IDS).sum() > 100:
+    ground = np.isin(ref_sem_N, GROUND_IDS)
+  else:
+    z_low = np.percentile(xyz[:, 2], 10)
+    ground = xyz[:, 2] < z_low + 0.25
+  lo = np.asarray(grid.crop_min[:2], np.float64)
+  hi = np.asarray(grid.crop_max[:2], np.float64)
+  r_xy = np.linalg.norm(xyz[:, :2], axis=1)
+  cand = np.nonzero(ground & (r_xy > 4.0) & np.all(xyz[:, :2] > lo + 2, axis=1)
+                    & np.all(xyz[:, :2] < hi - 2, axis=1))[0]
+  if cand.size == 0:
+    return []
+  shape = np.ceil((hi - lo) / cell).astype(int)
+  occ = np.zeros(shape, bool)
+  obst = xyz[~ground]
+  oc = np.floor((obst[:, :2] - lo) / cell).astype(int)
+  ok = np.all((oc >= 0) & (oc < shape), axis=1)
+  occ[oc[ok, 0], oc[ok, 1]] = True
+
+  def footprint(center_2, radius):
+    c0 = np.floor((center_2 - radius - lo) / cell).astype(int)
+    c1 = np.floor((center_2 + radius - lo) / cell).astype(int) + 1
+    c0 = np.clip(c0, 0, shape)
+    c1 = np.clip(c1, 0, shape)
+    return slice(c0[0], c1[0]), slice(c0[1], c1[1])
+
+  out = []
+  for _ in range(num_objects):
+    obj = bank.objects[rng.integers(len(bank))]
+    yaw = rng.uniform(-np.pi, np.pi)
+    direction = obj.heading + yaw + (np.pi if rng.random() < 0.5 else 0.0)
+    speed = rng.uniform(0.0, MAX_SPEED[obj.kind]) if rng.random() < 0.6 else 0.0
+    vel = speed * np.array([np.cos(direction), np.sin(direction)])
+    for _ in range(tries):
+      g = xyz[cand[rng.integers(cand.size)]]
+      end = g[:2] - vel * max_shift
+      rad = obj.radius + 0.2
+      s0, s1 = footprint(g[:2], rad), footprint(end, rad)
+      if occ[s0].any() or occ[s1].any():
+        continue
+      occ[s0] = True
+      occ[s1] = True
+      c, s = np.cos(yaw), np.sin(yaw)
+      rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+      placed = obj.xyz_Kx3.astype(np.float64) @ rot.T + np.array([g[0], g[1], g[2]])
+      out.append(PastedObject(placed, obj.remission_K, vel, speed_label(speed), 2))
+      break
+  return out
+
+
+# ----------------------------------------------------------------------------- drawing
+
+def _rv_pixels(xyz_Nx3: np.ndarray, sensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """(row, col, range) of points in a range image of sensor.rv_height x sensor.rv_width."""
+  h, w = int(sensor.rv_height), int(sensor.rv_width)
+  up, down = np.deg2rad(sensor.fov_up_deg), np.deg2rad(sensor.fov_down_deg)
+  r = np.linalg.norm(xyz_Nx3, axis=1)
+  elev = np.arcsin(np.clip(xyz_Nx3[:, 2] / np.maximum(r, 1e-6), -1.0, 1.0))
+  row = np.clip(np.floor((up - elev) / ((up - down) / h)), 0, h - 1).astype(np.int64)
+  col = np.floor((np.pi - np.arctan2(xyz_Nx3[:, 0], xyz_Nx3[:, 1])) / (2 * np.pi / w))
+  col = np.mod(col, w).astype(np.int64)
+  return row, col, r
+
+
+def paste_into_frame(xyz_Nx3, remission_N, mos_N, movable_N, objects: list[PastedObject],
+                     frame_from_ref_4x4: np.ndarray, frames_before_ref: int, dt: float, sensor,
+                     margin: float = 0.3, index_N: np.ndarray | None = None):
+  """Draws the objects into one frame (its sensor coordinates), removing occluded points.
+
+  In the frame `frames_before_ref` frames before the reference, an object sits at -v * n * dt.
+  Background points behind an object's range-view pixel (3x3 dilated) are removed; object points
+  behind a nearer background point are dropped. Returns (xyz, remission, mos, movable, index)
+  with index = index_N for kept background points and -1 for pasted ones.
+  """
+  if index_N is None:
+    index_N = np.arange(xyz_Nx3.shape[0], dtype=np.int32)
+  if not objects:
+    return xyz_Nx3, remission_N, mos_N, movable_N, index_N
+  h, w = int(sensor.rv_height), int(sensor.rv_width)
+  obj_xyz, obj_rem, obj_mos, obj_mov = [], [], [], []
+  for o in objects:
+    shift = np.zeros(3)
+    shift[:2] = -o.velocity_2 * frames_before_ref * dt
+    obj_xyz.append(transform(o.xyz_Kx3 + shift, frame_from_ref_4x4))
+    obj_rem.append(o.remission_K)
+    obj_mos.append(np.full(o.xyz_Kx3.shape[0], o.mos, np.int32))
+    obj_mov.append(np.full(o.xyz_Kx3.shape[0], o.movable, np.int32))
+  oxyz = np.concatenate(obj_xyz)
+  orow, ocol, orng = _rv_pixels(oxyz, sensor)
+  obj_img = np.full((h, w), np.inf)
+  np.minimum.at(obj_img, (orow, ocol), orng)
+  obj_img = ndimage.minimum_filter(obj_img, size=3, mode="wrap")
+  brow, bcol, brng = _rv_pixels(xyz_Nx3, sensor)
+  keep_bg = ~(brng > obj_img[brow, bcol] + margin)
+  bg_img = np.full((h, w), np.inf)
+  np.minimum.at(bg_img, (brow[keep_bg], bcol[keep_bg]), brng[keep_bg])
+  keep_obj = ~(bg_img[orow, ocol] < orng - margin)
+  return (np.concatenate([xyz_Nx3[keep_bg], oxyz[keep_obj].astype(xyz_Nx3.dtype)]),
+          np.concatenate([remission_N[keep_bg], np.concatenate(obj_rem)[keep_obj]]),
+          np.concatenate([mos_N[keep_bg], np.concatenate(obj_mos)[keep_obj]]),
+          np.concatenate([movable_N[keep_bg], np.concatenate(obj_mov)[keep_obj]]),
+          np.concatenate([index_N[keep_bg], np.full(int(keep_obj.sum()), -1, np.int32)]))

@@ -1,0 +1,275 @@
+"""SemanticKITTI sequences as network windows and training runs (DESIGN "Data").
+
+A window for frame t holds frames [t, t-1, ..., t-N] (N = data.num_past_frames) moved into frame
+t with inv(P_t) @ P_{t-n}; at a sequence start, missing predecessors repeat the earliest frame.
+A training sample is a run of T = data.run_length consecutive windows, oldest first, sharing one
+augmentation draw. Frames without a .label file are allowed (labels 0, has_labels False).
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import os
+import threading
+
+import numpy as np
+
+from streammos_jax.data import augment, features, kitti_io, label_maps
+
+
+@dataclasses.dataclass
+class _Sequence:
+  name: str
+  path: str
+  indices: list[int]            # frame numbers, sorted
+  poses_Sx4x4: np.ndarray       # LiDAR frame, indexed by frame number
+  labelled: set[int]
+
+
+@dataclasses.dataclass
+class _Frame:
+  """A loaded scan in its own sensor frame, non-finite points removed."""
+  xyz_Nx3: np.ndarray           # float32
+  remission_N: np.ndarray       # float32
+  mos_N: np.ndarray             # int32
+  movable_N: np.ndarray         # int32
+  sem_N: np.ndarray | None      # semantic ids or None without labels
+  orig_index_N: np.ndarray      # int32 index into the original scan
+  num_points: int               # original scan size
+
+
+class SemanticKittiSequences:
+  """Frames of `root/sequences/<seq>` for the given sequence names."""
+
+  def __init__(self, root: str, sequences, config, cache_frames: int = 16):
+    self.root = root
+    self.config = config
+    self.grid = config.grid
+    self.sensor = config.sensor
+    self.data_cfg = config.data
+    self.num_past = int(config.data.num_past_frames)
+    self.run_length = int(config.data.run_length)
+    self._seqs: dict[str, _Sequence] = {}
+    for seq in sequences:
+      seq = str(seq)
+      self._seqs[seq] = self._open_sequence(seq)
+    self.sequences = list(self._seqs)
+    self.frames = [(s, i) for s in self.sequences for i in self._seqs[s].indices]
+    self._runs = []   # (seq, position of the newest window's frame)
+    for s in self.sequences:
+      n = len(self._seqs[s].indices)
+      first = min(self.run_length - 1, n - 1)
+      self._runs.extend((s, p) for p in range(first, n))
+    self._cache: collections.OrderedDict = collections.OrderedDict()
+    self._cache_size = cache_frames
+    self._lock = threading.Lock()
+    self._bank = augment.LazyBank(self)
+
+  def __getstate__(self):
+    state = dict(self.__dict__)
+    state["_cache"] = collections.OrderedDict()
+    del state["_lock"], state["_bank"]
+    return state
+
+  def __setstate__(self, state):
+    self.__dict__.update(state)
+    self._lock = threading.Lock()
+    self._bank = augment.LazyBank(self)
+
+  # --------------------------------------------------------------------------- opening
+
+  def _open_sequence(self, seq: str) -> _Sequence:
+    path = kitti_io.sequence_dir(self.root, seq)
+    indices = kitti_io.list_scans(path)
+    if not indices:
+      raise kitti_io.DataError(f"{os.path.join(path, 'velodyne')}: no .bin scans")
+    poses = kitti_io.read_poses(path)
+    if poses.shape[0] < indices[-1] + 1:
+      raise kitti_io.DataError(
+          f"{os.path.join(path, 'poses.txt')}: has {poses.shape[0]} poses but velodyne/ has "
+          f"{len(indices)} scans (up to {indices[-1]:06d}.bin); need one pose per scan")
+    labelled = {i for i in indices if os.path.isfile(kitti_io.label_path(path, i))}
+    return _Sequence(seq, path, indices, poses, labelled)
+
+  # --------------------------------------------------------------------------- raw access
+
+  def __len__(self) -> int:
+    return len(self.frames)
+
+  @property
+  def num_train_samples(self) -> int:
+    return len(self._runs)
+
+  def sequence_frames(self, seq: str) -> list[int]:
+    return list(self._seqs[seq].indices)
+
+  def has_labels(self, seq: str, idx: int) -> bool:
+    return idx in self._seqs[seq].labelled
+
+  def scan(self, seq: str, idx: int) -> np.ndarray:
+    """Original scan float32 [N, 4]."""
+    return kitti_io.read_scan(kitti_io.scan_path(self._seqs[seq].path, idx))
+
+  def raw_labels(self, seq: str, idx: int, n_points: int | None = None) -> np.ndarray | None:
+    """Raw uint32 labels [N], or None when the frame has no .label file."""
+    s = self._seqs[seq]
+    if idx not in s.labelled:
+      return None
+    if n_points is None:
+      n_points = os.path.getsize(kitti_io.scan_path(s.path, idx)) // 16
+    return kitti_io.read_labels(kitti_io.label_path(s.path, idx), n_points)
+
+  def labels(self, seq: str, idx: int) -> np.ndarray:
+    """MOS labels int32 [N] of the original scan (zeros when unlabelled)."""
+    raw = self.raw_labels(seq, idx)
+    if raw is None:
+      return np.zeros(os.path.getsize(kitti_io.scan_path(self._seqs[seq].path, idx)) // 16,
+                      np.int32)
+    return label_maps.mos_lut(raw)
+
+  def pose(self, seq: str, idx: int) -> np.ndarray:
+    """LiDAR-frame pose float64 [4, 4]."""
+    return self._seqs[seq].poses_Sx4x4[idx].copy()
+
+  def _frame(self, seq: str, idx: int) -> _Frame:
+    key = (seq, idx)
+    with self._lock:
+      if key in self._cache:
+        self._cache.move_to_end(key)
+        return self._cache[key]
+    pts = self.scan(seq, idx)
+    raw = self.raw_labels(seq, idx, pts.shape[0])
+    finite = np.all(np.isfinite(pts), axis=1)
+    orig = np.nonzero(finite)[0].astype(np.int32)
+    pts_f = pts[finite]
+    if raw is None:
+      mos = np.zeros(orig.size, np.int32)
+      mov = np.zeros(orig.size, np.int32)
+      sem = None
+    else:
+      raw = raw[finite]
+      mos, mov, sem = label_maps.mos_lut(raw), label_maps.movable_lut(raw), label_maps.semantic(raw)
+    fr = _Frame(np.ascontiguousarray(pts_f[:, :3]), pts_f[:, 3].copy(), mos, mov, sem, orig,
+                pts.shape[0])
+    with self._lock:
+      self._cache[key] = fr
+      while len(self._cache) > self._cache_size:
+        self._cache.popitem(last=False)
+    return fr
+
+  @property
+  def object_bank(self) -> augment.ObjectBank:
+    """Copy-paste bank from this dataset's labelled frames (built once, cached)."""
+    return self._bank.get()
+
+  # --------------------------------------------------------------------------- windows
+
+  def _position(self, seq: str, idx: int) -> int:
+    s = self._seqs[seq]
+    pos = int(np.searchsorted(s.indices, idx))
+    if pos >= len(s.indices) or s.indices[pos] != idx:
+      raise KeyError(f"sequence {seq} has no frame {idx}")
+    return pos
+
+  def window(self, seq: str, idx: int, mode: str = "eval", rng: np.random.Generator | None = None,
+             aug: augment.GeomDraw | None = None) -> dict:
+    """One window for frame idx: see DESIGN (train: resampled, eval: padded with index_P)."""
+    out = self._build_run(seq, [self._position(seq, idx)], mode, rng, aug, [])
+    return {k: v[0] for k, v in out.items()}
+
+  def train_sample(self, i: int, rng: np.random.Generator) -> dict:
+    """Run i: T consecutive training windows (oldest first) with one augmentation draw."""
+    seq, last = self._runs[i]
+    positions = [max(last - k, 0) for k in range(self.run_length - 1, -1, -1)]
+    aug_cfg = self.data_cfg.augment
+    geom, objects = None, []
+    if aug_cfg.enabled:
+      geom = augment.draw_geometric(rng, aug_cfg)
+      if aug_cfg.copy_paste_max > 0:
+        n_obj = int(rng.integers(0, aug_cfg.copy_paste_max + 1))
+        if n_obj:
+          s = self._seqs[seq]
+          ref = self._frame(seq, s.indices[positions[-1]])
+          span = positions[-1] - max(positions[0] - self.num_past, 0)
+          objects = augment.plan_copy_paste(
+              self.object_bank, ref.xyz_Nx3, ref.sem_N, n_obj, self.grid,
+              span * aug_cfg.copy_paste_frame_dt, rng)
+    out = self._build_run(seq, positions, "train", rng, geom, objects)
+    return {"feats_TxFxPx7": out["feats_FxPx7"], "valid_TxFxP": out["valid_FxP"],
+            "mos_TxP": out["mos_P"], "movable_TxP": out["movable_P"]}
+
+  def _build_run(self, seq: str, positions: list[int], mode: str, rng, geom, objects) -> dict:
+    """Windows for the frames at `positions` (oldest first), stacked on a leading axis."""
+    if mode not in ("train", "eval"):
+      raise ValueError(f"mode must be 'train' or 'eval', got {mode!r}")
+    if mode == "train" and rng is None:
+      rng = np.random.default_rng()
+    s = self._seqs[seq]
+    ref_pos = positions[-1]
+    needed = sorted({max(p - n, 0) for p in positions for n in range(self.num_past + 1)})
+    frames = {}
+    for q in needed:
+      fr = self._frame(seq, s.indices[q])
+      xyz, rem, mos, mov, ind = (fr.xyz_Nx3, fr.remission_N, fr.mos_N, fr.movable_N,
+                                 fr.orig_index_N)
+      if objects:
+        q_from_ref = np.linalg.inv(s.poses_Sx4x4[s.indices[q]]) @ s.poses_Sx4x4[s.indices[ref_pos]]
+        xyz, rem, mos, mov, ind = augment.paste_into_frame(
+            xyz, rem, mos, mov, objects, q_from_ref, ref_pos - q,
+            self.data_cfg.augment.copy_paste_frame_dt, self.sensor, index_N=ind)
+      frames[q] = (fr, xyz, rem, mos, mov, ind)
+
+    P = int(self.data_cfg.points_per_frame if mode == "train" else self.data_cfg.eval_points)
+    F = self.num_past + 1
+    W = len(positions)
+    feats = np.zeros((W, F, P, features.NUM_FEATURES), np.float32)
+    valid = np.zeros((W, F, P), bool)
+    mos_out = np.zeros((W, P), np.int32)
+    mov_out = np.zeros((W, P), np.int32)
+    index_out = np.full((W, P), -1, np.int32)
+    num_points, has_labels = [], []
+    crop_lo = np.asarray(self.grid.crop_min, np.float32)
+    crop_hi = np.nextafter(np.asarray(self.grid.crop_max, np.float32), np.float32(-np.inf))
+    for w, p in enumerate(positions):
+      inv_t = np.linalg.inv(s.poses_Sx4x4[s.indices[p]])
+      for n in range(F):
+        q = max(p - n, 0)
+        fr, xyz, rem, mos, mov, ind = frames[q]
+        m = inv_t @ s.poses_Sx4x4[s.indices[q]]   # frame q -> window frame p
+        if geom is not None:
+          m = geom.matrix_4x4 @ m                    # then the sample's augmentation
+        xyz = xyz @ m[:3, :3].T.astype(np.float32) + m[:3, 3].astype(np.float32)
+        keep = np.nonzero(features.crop_mask(xyz, self.grid))[0]
+        if mode == "train":
+          if keep.size == 0:
+            continue
+          sel = keep[rng.integers(0, keep.size, P)]
+          valid[w, n] = True
+        else:
+          if keep.size > P:
+            raise kitti_io.DataError(
+                f"{kitti_io.scan_path(s.path, s.indices[q])}: {keep.size} points inside the "
+                f"crop exceed data.eval_points={P}; raise data.eval_points "
+                f"(e.g. --config.data.eval_points={int(keep.size * 1.25)})")
+          sel = keep
+          valid[w, n, :sel.size] = True
+        pts = xyz[sel]
+        if geom is not None and geom.jitter_std > 0 and rng is not None:
+          # Per-point jitter after the (scale ~1) transform; clipped so the crop still holds.
+          pts += rng.standard_normal(pts.shape, dtype=np.float32) * np.float32(geom.jitter_std)
+          np.clip(pts, crop_lo, crop_hi, out=pts)
+        feats[w, n, :sel.size] = features.point_features(pts, rem[sel], self.grid)
+        if n == 0:
+          mos_out[w, :sel.size] = mos[sel]
+          mov_out[w, :sel.size] = mov[sel]
+          if mode == "eval":
+            index_out[w, :sel.size] = ind[sel]
+      fr0 = frames[p][0]
+      num_points.append(fr0.num_points)
+      has_labels.append(fr0.sem_N is not None)
+    out = {"feats_FxPx7": feats, "valid_FxP": valid, "mos_P": mos_out, "movable_P": mov_out}
+    if mode == "eval":
+      out["index_P"] = index_out
+      out["num_points"] = num_points
+      out["has_labels"] = has_labels
+    return out

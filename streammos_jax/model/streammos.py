@@ -1,0 +1,224 @@
+"""StreamMOS network (SPEC 3-5) and its functional streaming API (docs/DESIGN.md).
+
+Resolutions for a BEV size S and range image h x w (config.grid.bev_size, config.sensor):
+point grids S x S (one per frame, concatenated [t, t-1, ...]); MVE 1 at S/2 (RV h/2 x w/2);
+MVE 2 at S/4 (RV h/4 x w/4); layer 3, memory and fusion at S/8 (memory tokens (S/8)^2 x
+widths[2], row-major); decoder, auxiliary heads and `aux_cell_BxP` at S/2.
+
+Functional API (pure; BN statistics are explicit state, never hidden mutation):
+  init_variables(config, rng, window) -> {'params', 'batch_stats'}
+  initial_memory(params, config, batch_size) -> mem_BxHWxC
+  stream_step(config, params, batch_stats, memory, window, train, rng)
+      -> (outputs, new_memory, new_batch_stats)
+  stream_scan(config, params, batch_stats, memory, windows, train, rng)
+      -> (outputs with a T axis after B, keys renamed motion_BxTxPx3 etc., final memory,
+      batch_stats); window t uses
+      rng fold_in(rng, t), so it equals T stream_step calls made with those rngs.
+Parameter subtrees: 'point_encoder', 'mve1', 'mve2', 'layer3', 'fusion', 'decoder0/1',
+'aux_x0', 'aux_x1', 'aux_mem', 'motion_head', 'movable_head' (head 2; stage 2 trains only this),
+'memory_embedding' (the learned initial memory, N(0, 1)).
+
+Extra model key (ours): `model.freeze_stage1` (default False). When True and train=True, all
+modules but 'movable_head' run in inference mode (running BN statistics, no dropout): the stage-2
+setting where the stage-1 network is frozen. Only head 2's batch statistics then change.
+"""
+from __future__ import annotations
+
+from typing import Any, Dict, Optional, Tuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from streammos_jax.model.blocks import ConvStage, PointEncoder, PointHead, batch_norm, conv
+from streammos_jax.model.encoder import MVELayer
+from streammos_jax.model.fusion import TemporalFusion
+from streammos_jax.model.projections import (bev_coords, cell_index, gather_from_grid,
+                                             rv_coords, scatter_to_grid)
+from streammos_jax.model.resize import resize_align_corners
+
+Array = jax.Array
+
+
+def _get(cfg, key: str, default):
+  return cfg[key] if key in cfg else default
+
+
+class StreamMOS(nn.Module):
+  """StreamMOS-V(I) network; one call = one streamed window."""
+  model: Any   # config.model
+  grid: Any    # config.grid
+  sensor: Any  # config.sensor
+
+  @nn.compact
+  def __call__(self, feats_BxFxPx7: Array, valid_BxFxP: Array, memory_BxHWxC: Optional[Array],
+               train: bool) -> Tuple[Dict[str, Array], Array]:
+    m, s = self.model, int(self.grid.bev_size)
+    b, nf, p, _ = feats_BxFxPx7.shape
+    w1, w2, w3 = m.widths
+    sm = s // 8
+    tr = train and not _get(m, "freeze_stage1", False)   # train flag of the stage-1 modules
+
+    emb = self.param("memory_embedding", nn.initializers.normal(1.0), (sm * sm, w3))
+    if memory_BxHWxC is None:
+      memory_BxHWxC = jnp.broadcast_to(emb[None], (b, sm * sm, w3))
+
+    # Point-wise encoder, shared by all frames, then one S x S map per frame.
+    pe = PointEncoder(m.point_channels, name="point_encoder")(feats_BxFxPx7, valid_BxFxP, tr)
+    c0 = pe.shape[-1]
+    xyz_all = feats_BxFxPx7[..., :3]
+    bev_all = bev_coords(xyz_all, self.grid, s)                       # B,F,P,2 at S
+    maps = scatter_to_grid(pe.reshape(b * nf, p, c0), bev_all.reshape(b * nf, p, 2),
+                           valid_BxFxP.reshape(b * nf, p), s, s)
+    bev_BxSxSxFC = jnp.transpose(maps.reshape(b, nf, s, s, c0), (0, 2, 3, 1, 4)).reshape(
+        b, s, s, nf * c0)
+
+    # Current frame's points carry features between views.
+    valid = valid_BxFxP[:, 0]
+    bev0 = bev_all[:, 0]
+    rh, rw = int(self.sensor.rv_height), int(self.sensor.rv_width)
+    rv1 = rv_coords(xyz_all[:, 0], self.sensor, rh // 2, rw // 2)
+    rv2 = rv1 / 2.0
+    acb = tuple(tuple(k) for k in m.acb_kernels) if m.acb else (None, None)
+
+    x0, _ = MVELayer(w1, 1, 1, acb[0], m.views, (rh // 2, rw // 2), name="mve1")(
+        bev_BxSxSxFC, bev0, bev0 / 2, rv1, valid, tr)
+    x1, rv_pts = MVELayer(w2, 2, 2, acb[1], m.views, (rh // 4, rw // 4), name="mve2")(
+        x0, bev0 / 2, bev0 / 4, rv2, valid, tr)
+    f_t = ConvStage(w3, 2, 4, None, name="layer3")(x1, tr)
+
+    h_t = TemporalFusion(m.fusion, _get(m, "fusion_layers", 2), m.heads, m.sample_points,
+                         m.ffn, name="fusion")(f_t, memory_BxHWxC)
+    new_memory = h_t.reshape(b, -1, h_t.shape[-1])
+
+    # Decoder at S/2 with align_corners=True upsampling.
+    hh, ww = x0.shape[1], x0.shape[2]
+    x1_up = resize_align_corners(x1, hh, ww)
+    h_up = resize_align_corners(h_t, hh, ww)
+    d = jnp.concatenate([x0, x1_up, h_up], axis=-1)
+    for i, ch in enumerate(m.decoder):
+      d = conv(ch, name=f"decoder{i}")(d)
+      d = nn.leaky_relu(batch_norm(tr, name=f"decoder{i}_bn")(d), 0.01)
+    aux = jnp.stack([nn.Dense(3, name="aux_x0")(x0), nn.Dense(3, name="aux_x1")(x1_up),
+                     nn.Dense(3, name="aux_mem")(h_up)], axis=1)
+
+    # Point heads on [encoder feature, B2P(decoder), RV point feature of MVE 2].
+    pts = jnp.concatenate([pe[:, 0], gather_from_grid(d, bev0 / 2), rv_pts], axis=-1)
+    pts = pts * valid[..., None].astype(pts.dtype)
+    out = {
+        "motion_BxPx3": PointHead(tuple(m.head_hidden), 3, m.dropout, name="motion_head")(
+            pts, valid, tr),
+        "aux_Bx3xHxWx3": aux,
+        "aux_cell_BxP": cell_index(bev0 / 2, valid, hh, ww),
+    }
+    if m.head2:
+      out["movable_BxPx3"] = PointHead(tuple(m.head_hidden), 3, m.dropout,
+                                       name="movable_head")(pts, valid, train)
+    return out, new_memory
+
+
+def build_model(config) -> StreamMOS:
+  return StreamMOS(config.model, config.grid, config.sensor)
+
+
+def _split_window(window) -> Tuple[Array, Array]:
+  return jnp.asarray(window["feats_BxFxPx7"], jnp.float32), jnp.asarray(window["valid_BxFxP"])
+
+
+def init_variables(config, rng: Array, window) -> Dict[str, Any]:
+  """Initialises {'params', 'batch_stats'} for windows shaped like `window`.
+
+  Uses `lazy_init` (no forward pass is run or compiled) and draws the initial values with an
+  'unsafe_rbg' key made from `rng`'s bits: XLA:CPU compiles threefry-based initialisers of ~150
+  parameters very slowly (~25 s for the tiny config against ~8 s). Deterministic given rng.
+  """
+  feats, valid = _split_window(window)
+  model = build_model(config)
+  if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
+    rng = jax.random.key_data(rng)
+  bits = jnp.asarray(rng, jnp.uint32).reshape(-1)
+  key = jax.random.wrap_key_data(jnp.concatenate([bits, bits ^ jnp.uint32(0x9E3779B9)])[:4],
+                                 impl="unsafe_rbg")
+  f = jax.ShapeDtypeStruct(feats.shape, feats.dtype)
+  v = jax.ShapeDtypeStruct(valid.shape, valid.dtype)
+  k1, k2 = jax.random.split(key)
+  init = jax.jit(lambda k1, k2: model.lazy_init({"params": k1, "dropout": k2}, f, v, None, False))
+  out = init(k1, k2)
+  return {"params": out["params"], "batch_stats": out["batch_stats"]}
+
+
+def abstract_variables(config, window_shapes=None) -> Dict[str, Any]:
+  """Shapes of the variables via jax.eval_shape (no computation)."""
+  s = int(config.grid.bev_size)
+  nf = int(config.data.num_past_frames) + 1
+  feats = jax.ShapeDtypeStruct((1, nf, 64, 7), jnp.float32)
+  valid = jax.ShapeDtypeStruct((1, nf, 64), jnp.bool_)
+  model = build_model(config)
+  return jax.eval_shape(
+      lambda a, b: model.init({"params": jax.random.PRNGKey(0),
+                               "dropout": jax.random.PRNGKey(1)}, a, b, None, False),
+      feats, valid)
+
+
+def count_params(params) -> int:
+  """Number of scalars in a parameter tree (works on arrays and ShapeDtypeStructs)."""
+  n = 0
+  for x in jax.tree_util.tree_leaves(params):
+    k = 1
+    for d in x.shape:
+      k *= int(d)
+    n += k
+  return n
+
+
+def initial_memory(params, config, batch_size: int) -> Array:
+  """The learned start-of-stream memory broadcast to a batch: [B, (S/8)^2, widths[2]]."""
+  emb = params["memory_embedding"]
+  return jnp.broadcast_to(emb[None], (batch_size,) + emb.shape)
+
+
+def stream_step(config, params, batch_stats, memory: Array, window, train: bool,
+                rng: Optional[Array] = None):
+  """One streamed window -> (outputs, new_memory, new_batch_stats). rng feeds dropout."""
+  feats, valid = _split_window(window)
+  model = build_model(config)
+  variables = {"params": params, "batch_stats": batch_stats}
+  if train:
+    if rng is None:
+      rng = jax.random.PRNGKey(0)
+    (out, mem), upd = model.apply(variables, feats, valid, memory, True,
+                                  rngs={"dropout": rng}, mutable=["batch_stats"])
+    return out, mem, upd["batch_stats"]
+  out, mem = model.apply(variables, feats, valid, memory, False)
+  return out, mem, batch_stats
+
+
+def stream_scan(config, params, batch_stats, memory: Array, windows, train: bool,
+                rng: Optional[Array] = None):
+  """Streams T windows (`feats_BxTxFxPx7`, `valid_BxTxFxP`) with jax.lax.scan.
+
+  Carries (memory, batch_stats); window t uses dropout rng fold_in(rng, t). Returns outputs with
+  a T axis after B, named accordingly (motion_BxTxPx3, movable_BxTxPx3, aux_BxTx3xHxWx3,
+  aux_cell_BxTxP; see `scan_key`), the final memory and the final batch_stats.
+  """
+  feats = jnp.moveaxis(jnp.asarray(windows["feats_BxTxFxPx7"], jnp.float32), 1, 0)
+  valid = jnp.moveaxis(jnp.asarray(windows["valid_BxTxFxP"]), 1, 0)
+  if rng is None:
+    rng = jax.random.PRNGKey(0)
+  t_idx = jnp.arange(feats.shape[0])
+
+  def body(carry, xs):
+    mem, bs = carry
+    f, v, t = xs
+    out, mem, bs = stream_step(config, params, bs, mem, {"feats_BxFxPx7": f, "valid_BxFxP": v},
+                               train, jax.random.fold_in(rng, t))
+    return (mem, bs), out
+
+  (mem, bs), outs = jax.lax.scan(body, (memory, batch_stats), (feats, valid, t_idx))
+  return {scan_key(k): jnp.moveaxis(x, 0, 1) for k, x in outs.items()}, mem, bs
+
+
+def scan_key(step_key: str) -> str:
+  """Output name with the T axis after B: 'motion_BxPx3' -> 'motion_BxTxPx3'."""
+  name, shape = step_key.rsplit("_", 1)
+  return f"{name}_{shape.replace('B', 'BxT', 1)}"

@@ -1,0 +1,10 @@
+"""LiDAR simulator writing SemanticKITTI layout: the project's default data set.
+
+    python -m streammos_jax.synthetic --out data/synthetic --preset small
+
+`generate(out, preset, seed)` is the library entry point; presets: small, hdl64, livox.
+"""
+from streammos_jax.synthetic.simulate import DATASETS, PRESETS, generate, kitti_calib
+from streammos_jax.synthetic.world import MOVING_SPEED
+
+__all__ = ["DATASETS", "PRESETS", "generate", "kitti_calib", "MOVING_SPEED"]

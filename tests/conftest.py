@@ -1,0 +1,97 @@
+"""Shared data fixtures: tiny synthetic SemanticKITTI sequences written with kitti_io."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from streammos_jax.data import kitti_io
+
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# A realistic, non-identity LiDAR-to-camera transform (KITTI-like axes swap + offset).
+TR_4x4 = np.array([[0.0, -1.0, 0.0, -0.01],
+                   [0.0, 0.0, -1.0, -0.05],
+                   [1.0, 0.0, 0.0, -0.29],
+                   [0.0, 0.0, 0.0, 1.0]])
+N_STATIC = 300
+CAR_SPEED = 5.0  # m/s along world x
+DT = 0.1
+
+
+def lidar_pose(t: int) -> np.ndarray:
+  """Ego pose of frame t in the world (LiDAR frame)."""
+  yaw = 0.05 * t
+  c, s = np.cos(yaw), np.sin(yaw)
+  p = np.eye(4)
+  p[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+  p[:3, 3] = [1.0 * t, 0.2 * t, 0.0]
+  return p
+
+
+def _box(rng, center, size, n):
+  return center + (rng.random((n, 3)) - 0.5) * size
+
+
+def write_sequence(seq_dir: str, num_frames: int, seed: int, labelled: int | None = None,
+                   nan_points: int = 0) -> None:
+  """World: ground + wall (static), a parked car (id 10, inst 2), a moving car (252, inst 1).
+
+  Scan t holds the static points first (same order in every frame), then the cars.
+  """
+  rng = np.random.default_rng(seed)
+  ground = np.c_[rng.uniform(-20, 20, (N_STATIC - 60, 2)), np.full(N_STATIC - 60, -1.7)]
+  wall = _box(rng, np.array([8.0, 10.0, 0.0]), np.array([10.0, 0.2, 3.0]), 60)
+  static_xyz = np.r_[ground, wall]
+  static_lab = np.r_[np.full(N_STATIC - 60, 40), np.full(60, 50)].astype(np.uint32)
+  parked = _box(rng, np.array([6.0, -4.0, -0.95]), np.array([4.0, 1.8, 1.5]), 40)
+  car0 = _box(rng, np.array([-6.0, 3.0, -0.95]), np.array([4.0, 1.8, 1.5]), 40)
+  lab = np.r_[static_lab, np.full(40, 10 | (2 << 16)), np.full(40, 252 | (1 << 16))]
+  rem_all = rng.random(lab.size).astype(np.float32)
+  poses_cam = []
+  for t in range(num_frames):
+    car = car0 + np.array([CAR_SPEED * DT * t, 0.0, 0.0])
+    world = np.r_[static_xyz, parked, car]
+    p = lidar_pose(t)
+    local = (world - p[:3, 3]) @ p[:3, :3]
+    pts = np.c_[local, rem_all].astype(np.float32)
+    labels = lab.astype(np.uint32)
+    if nan_points:
+      pts = np.r_[pts, np.full((nan_points, 4), np.nan, np.float32)]
+      labels = np.r_[labels, np.full(nan_points, 40, np.uint32)]
+    kitti_io.write_scan(kitti_io.scan_path(seq_dir, t), pts)
+    if labelled is None or t < labelled:
+      kitti_io.write_labels(kitti_io.label_path(seq_dir, t), labels)
+    poses_cam.append(p)
+  cam = kitti_io.lidar_to_camera_poses(np.stack(poses_cam), TR_4x4)
+  kitti_io.write_poses(os.path.join(seq_dir, "poses.txt"), cam)
+  kitti_io.write_calib(os.path.join(seq_dir, "calib.txt"), TR_4x4)
+  kitti_io.write_times(os.path.join(seq_dir, "times.txt"), np.arange(num_frames) * DT)
+
+
+@pytest.fixture(scope="session")
+def tiny_root(tmp_path_factory) -> str:
+  """Root with sequences 00 (6 frames), 01 (5 frames), 02 (4 frames, labels for 0-1, NaNs)."""
+  root = str(tmp_path_factory.mktemp("kitti"))
+  write_sequence(os.path.join(root, "sequences", "00"), 6, seed=0)
+  write_sequence(os.path.join(root, "sequences", "01"), 5, seed=1)
+  write_sequence(os.path.join(root, "sequences", "02"), 4, seed=2, labelled=2, nan_points=7)
+  return root
+
+
+@pytest.fixture()
+def tiny_config():
+  """configs/tiny with a crop that holds the whole synthetic world."""
+  from configs import tiny
+  c = tiny.get_config()
+  c.data.eval_points = 1024
+  c.data.points_per_frame = 256
+  return c
+
+
+def sample_root() -> str | None:
+  """The real SemanticKITTI sample (env STREAMMOS_SAMPLE or ../shared/data/...), or None."""
+  path = os.environ.get("STREAMMOS_SAMPLE") or os.path.join(
+      REPO_ROOT, "..", "shared", "data", "semantickitti-sample")
+  return path if os.path.isdir(os.path.join(path, "sequences", "00")) else None

@@ -1,0 +1,126 @@
+"""Projections and resize against straightforward NumPy loops (SPEC 3, 5)."""
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from configs import streammos_v
+from streammos_jax.model.projections import (bev_coords, bilinear_gather, cell_index,
+                                             rv_coords, scatter_max, scatter_to_grid,
+                                             gather_from_grid)
+from streammos_jax.model.resize import resize_align_corners
+
+
+def _np_scatter_max(f, rows, cols, valid, h, w):
+  out = np.full((h, w, f.shape[1]), -np.inf, np.float64)
+  for p in range(f.shape[0]):
+    i, j = int(math.floor(rows[p])), int(math.floor(cols[p]))
+    if valid[p] and 0 <= i < h and 0 <= j < w:
+      out[i, j] = np.maximum(out[i, j], f[p])
+  out[np.isneginf(out)] = 0.0
+  return out
+
+
+def _np_bilinear(g, rows, cols):
+  h, w, c = g.shape
+  out = np.zeros((rows.shape[0], c), np.float64)
+  for p in range(rows.shape[0]):
+    u, v = rows[p] - 0.5, cols[p] - 0.5
+    i0, j0 = int(math.floor(u)), int(math.floor(v))
+    for i in (i0, i0 + 1):
+      for j in (j0, j0 + 1):
+        if 0 <= i < h and 0 <= j < w:
+          out[p] += (1 - abs(u - i)) * (1 - abs(v - j)) * g[i, j]
+  return out
+
+
+def _points(rs, n, h, w):
+  # Includes points outside the grid (negative and beyond) and duplicates in a few cells.
+  rows = rs.uniform(-2.0, h + 2.0, n)
+  cols = rs.uniform(-2.0, w + 2.0, n)
+  rows[: n // 4] = rs.randint(0, 3, n // 4) + 0.3    # crowd a few cells
+  cols[: n // 4] = rs.randint(0, 3, n // 4) + 0.6
+  valid = rs.uniform(size=n) < 0.8
+  return rows, cols, valid
+
+
+def test_scatter_max_matches_loop():
+  rs = np.random.RandomState(0)
+  h, w, c, n = 7, 9, 5, 600
+  rows, cols, valid = _points(rs, n, h, w)
+  f = rs.normal(size=(n, c)).astype(np.float32) - 2.0     # mostly negative features
+  f[~valid] = 1e6                                        # padding must not leak in
+  coords = jnp.asarray(np.stack([rows, cols], -1), jnp.float32)
+  cell = cell_index(coords, jnp.asarray(valid), h, w)
+  got = scatter_max(jnp.asarray(f), cell, jnp.asarray(valid), h * w).reshape(h, w, c)
+  want = _np_scatter_max(f, rows, cols, valid, h, w)
+  np.testing.assert_allclose(np.asarray(got), want, rtol=0, atol=0)
+  assert (np.asarray(got) == 0).all(axis=-1).any()        # some empty cells stay 0
+  # Batched version with per-item offsets equals per-item scatters.
+  f2 = np.stack([f, f[::-1]]); c2 = np.stack([np.asarray(coords), np.asarray(coords)[::-1]])
+  v2 = np.stack([valid, valid[::-1]])
+  got2 = scatter_to_grid(jnp.asarray(f2), jnp.asarray(c2), jnp.asarray(v2), h, w)
+  np.testing.assert_array_equal(np.asarray(got2[1]),
+                                _np_scatter_max(f2[1], c2[1, :, 0], c2[1, :, 1], v2[1], h, w))
+
+
+def test_bilinear_gather_matches_loop():
+  rs = np.random.RandomState(1)
+  h, w, c, n = 6, 8, 3, 500
+  rows, cols, _ = _points(rs, n, h, w)
+  rows[:4] = [0.0, 0.5, h - 0.5, h + 0.7]               # borders, exact centres, outside
+  cols[:4] = [0.0, 0.5, w - 0.5, 3.0]
+  g = rs.normal(size=(h, w, c)).astype(np.float32)
+  got = bilinear_gather(jnp.asarray(g), jnp.asarray(np.stack([rows, cols], -1), jnp.float32))
+  np.testing.assert_allclose(np.asarray(got), _np_bilinear(g, rows, cols), atol=1e-5)
+  np.testing.assert_allclose(np.asarray(got[1]), g[0, 0], atol=1e-6)   # centre -> cell value
+  np.testing.assert_allclose(np.asarray(got[3]), 0.0)                   # far outside -> 0
+  gb = gather_from_grid(jnp.asarray(g)[None], jnp.asarray(np.stack([rows, cols], -1))[None])
+  np.testing.assert_allclose(np.asarray(gb[0]), np.asarray(got), atol=1e-6)
+
+
+def test_coordinate_functions():
+  c = streammos_v.get_config()
+  rs = np.random.RandomState(2)
+  xyz = rs.uniform(-60, 60, (200, 3)).astype(np.float32)
+  xyz[:, 2] = rs.uniform(-5, 3, 200)
+  bev = np.asarray(bev_coords(jnp.asarray(xyz), c.grid, 512))
+  np.testing.assert_allclose(bev[:, 0], (xyz[:, 0] + 50) / 100 * 512, rtol=1e-5, atol=1e-3)
+  np.testing.assert_allclose(bev[:, 1], (xyz[:, 1] + 50) / 100 * 512, rtol=1e-5, atol=1e-3)
+  rv = np.asarray(rv_coords(jnp.asarray(xyz), c.sensor, 64, 2048))
+  for p in range(20):
+    x, y, z = map(float, xyz[p])
+    r = math.sqrt(x * x + y * y + z * z)
+    row = (math.radians(3.0) - math.asin(z / r)) / (math.radians(28.0) / 64)
+    col = (math.pi - math.atan2(x, y)) / (2 * math.pi / 2048)
+    np.testing.assert_allclose(rv[p], [row, col], rtol=1e-4, atol=2e-3)
+  # A narrow-FOV sensor is only config.
+  c.sensor.fov_up_deg, c.sensor.fov_down_deg = 12.0, -12.0
+  rv2 = np.asarray(rv_coords(jnp.asarray([[10.0, 0.0, 0.0]]), c.sensor, 40, 100))
+  np.testing.assert_allclose(rv2[0, 0], 20.0, atol=1e-4)
+
+
+def _np_resize_ac(x, ho, wo):
+  b, h, w, c = x.shape
+  out = np.zeros((b, ho, wo, c))
+  for i in range(ho):
+    for j in range(wo):
+      u = i * (h - 1) / (ho - 1)
+      v = j * (w - 1) / (wo - 1)
+      i0, j0 = min(int(u), h - 1), min(int(v), w - 1)
+      i1, j1 = min(i0 + 1, h - 1), min(j0 + 1, w - 1)
+      a, bb = u - i0, v - j0
+      out[:, i, j] = ((1 - a) * (1 - bb) * x[:, i0, j0] + (1 - a) * bb * x[:, i0, j1]
+                      + a * (1 - bb) * x[:, i1, j0] + a * bb * x[:, i1, j1])
+  return out
+
+
+def test_resize_align_corners():
+  rs = np.random.RandomState(3)
+  x = rs.normal(size=(2, 5, 7, 3)).astype(np.float32)
+  got = np.asarray(resize_align_corners(jnp.asarray(x), 17, 25))
+  np.testing.assert_allclose(got, _np_resize_ac(x, 17, 25), atol=1e-5)
+  np.testing.assert_allclose(got[:, [0, -1]][:, :, [0, -1]], x[:, [0, -1]][:, :, [0, -1]],
+                             atol=1e-6)   # corners aligned
+  got4 = np.asarray(resize_align_corners(jnp.asarray(x[:, :4, :4]), 16, 16))
+  np.testing.assert_allclose(got4, _np_resize_ac(x[:, :4, :4], 16, 16), atol=1e-5)

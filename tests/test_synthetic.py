@@ -1,0 +1,182 @@
+"""The LiDAR simulator: SemanticKITTI layout, pose consistency, labels, splits, determinism."""
+from __future__ import annotations
+
+import filecmp
+import os
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from streammos_jax.data import kitti_io
+from streammos_jax.synthetic import __main__ as cli
+from streammos_jax.synthetic import simulate, world
+
+FRAMES = 12
+SPLITS = {"train": ["00", "01", "02", "03"], "val": ["04"], "test": ["05"]}
+VERTICAL_STATIC = [10, 18, 50, 51, 71, 80, 81]      # surfaces sampled densely by scan lines
+GROUND = [40, 44, 48, 72]
+ALLOWED = {10, 18, 30, 31, 40, 44, 48, 50, 51, 70, 71, 72, 80, 81, 252, 253, 254, 258}
+THINGS = {10: 10, 18: 18, 30: 30, 31: 31, 252: 10, 258: 18, 254: 30, 253: 31}
+
+
+@pytest.fixture(scope="module")
+def small_root(tmp_path_factory) -> str:
+  root = str(tmp_path_factory.mktemp("synthetic"))
+  simulate.generate(root, "small", seed=0, frames=FRAMES, workers=2)
+  return root
+
+
+def _frame(root, seq, t):
+  d = os.path.join(root, "sequences", seq)
+  pts = kitti_io.read_scan(kitti_io.scan_path(d, t))
+  lab = kitti_io.read_labels(kitti_io.label_path(d, t), n_points=pts.shape[0])
+  return pts, lab & 0xFFFF, lab >> 16
+
+
+def test_layout_is_readable_by_kitti_io(small_root):
+  seqs = sorted(os.listdir(os.path.join(small_root, "sequences")))
+  assert seqs == ["00", "01", "02", "03", "04", "05"]
+  for seq in seqs:
+    d = os.path.join(small_root, "sequences", seq)
+    assert kitti_io.list_scans(d) == list(range(FRAMES))
+    for t in range(FRAMES):
+      pts, sem, _ = _frame(small_root, seq, t)
+      assert pts.dtype == np.float32 and 20_000 < pts.shape[0] <= 32 * 1024
+      assert np.isfinite(pts).all() and (pts[:, 3] >= 0).all() and (pts[:, 3] <= 1).all()
+      assert set(np.unique(sem).tolist()) <= ALLOWED
+    poses = kitti_io.read_poses(d)
+    assert poses.shape == (FRAMES, 4, 4)
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-9)
+    np.testing.assert_allclose(kitti_io.read_times(os.path.join(d, "times.txt")),
+                               np.arange(FRAMES) * 0.1, atol=1e-6)
+    calib = kitti_io.read_calib(os.path.join(d, "calib.txt"))
+    tr = calib["Tr"]
+    assert not np.allclose(tr, np.eye(4), atol=0.1)
+    np.testing.assert_allclose(tr[:3, :3] @ tr[:3, :3].T, np.eye(3), atol=1e-9)
+    assert {"P0", "P1", "P2", "P3"} <= set(calib)
+    # The camera-frame file differs from the LiDAR-frame poses (the Tr path is exercised).
+    cam = kitti_io.read_camera_poses(os.path.join(d, "poses.txt"))
+    assert np.abs(cam[-1] - poses[-1]).max() > 0.1 or np.abs(poses[-1][:3, 3]).max() < 0.1
+
+
+def test_static_points_align_after_poses_moving_points_do_not(small_root):
+  """Frame t vs t-5 moved into frame t, points within 20 m (x, y): static surfaces coincide
+  (median nearest-neighbour distance below 3 noise sigmas plus half the 0.87 deg beam spacing
+  at ~6 m, i.e. 0.15 m, and sensitive to a 2 deg / 0.3 m pose error; ground
+  heights within a few cm) while moving objects lie away from every past point."""
+  moved = 0
+  for seq in ["00", "01", "02", "03", "04", "05"]:
+    poses = kitti_io.read_poses(os.path.join(small_root, "sequences", seq))
+    t, s = FRAMES - 1, FRAMES - 6
+    a, sa, ia = _frame(small_root, seq, t)
+    b, sb, _ = _frame(small_root, seq, s)
+    rel = np.linalg.inv(poses[t]) @ poses[s]
+    bb = b[:, :3] @ rel[:3, :3].T + rel[:3, 3]
+    near = np.linalg.norm(a[:, :2], axis=1) < 20.0
+    va, vb = near & np.isin(sa, VERTICAL_STATIC), np.isin(sb, VERTICAL_STATIC)
+    d_aligned = np.median(cKDTree(bb[vb]).query(a[va, :3])[0])
+    assert d_aligned < 0.15, (seq, d_aligned)
+    ga, gb = near & np.isin(sa, GROUND), np.isin(sb, GROUND)
+    _, j = cKDTree(bb[gb, :2]).query(a[ga, :2])
+    assert np.median(np.abs(a[ga, 2] - bb[gb][j, 2])) < 0.03, seq
+    moved += np.linalg.norm(rel[:3, 3]) > 1.0   # the ego drove, so the poses carry motion
+    # The measure is sensitive: a 2 deg / 0.3 m pose error breaks the fit.
+    c, sn = np.cos(np.radians(2.0)), np.sin(np.radians(2.0))
+    err = np.array([[c, -sn, 0, 0], [sn, c, 0, 0.3], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    wrong = err @ rel
+    bw = b[:, :3] @ wrong[:3, :3].T + wrong[:3, 3]
+    d_wrong = np.median(cKDTree(bw[vb]).query(a[va, :3])[0])
+    assert d_wrong > 2 * d_aligned, (seq, d_wrong, d_aligned)
+    # Moving objects, per object (a long truck moving along its length overlaps itself, so
+    # weigh objects, not points): the median object lies away from every past point.
+    dist = cKDTree(bb).query(a[:, :3])[0]
+    sel = near & (sa >= 251)
+    per_obj = [np.median(dist[sel & (ia == i)]) for i in np.unique(ia[sel])
+               if (sel & (ia == i)).sum() >= 10]
+    assert len(per_obj) >= 2, seq
+    assert np.median(per_obj) > max(0.3, 3 * d_aligned), (seq, per_obj, d_aligned)
+  assert moved >= 3
+
+
+def test_every_split_has_moving_parked_and_background(small_root):
+  for split, seqs in SPLITS.items():
+    sem = np.concatenate([_frame(small_root, q, t)[1] for q in seqs for t in range(FRAMES)])
+    assert (sem >= 251).sum() > 1000, split                         # moving
+    assert np.isin(sem, (10, 18)).sum() > 1000, split               # parked / stopped vehicles
+    assert np.isin(sem, (40, 48, 50, 72)).sum() > 10_000, split     # background
+    assert (sem == 254).any() and (sem == 252).any(), split
+
+
+def test_instances_unique_per_object(small_root):
+  for seq in ["00", "05"]:
+    owner = {}
+    for t in range(FRAMES):
+      _, sem, inst = _frame(small_root, seq, t)
+      thing = np.isin(sem, list(THINGS))
+      assert (inst[thing] > 0).all() and (inst[~thing] == 0).all()
+      for i, s in set(zip(inst[thing].tolist(), sem[thing].tolist())):
+        assert owner.setdefault(i, THINGS[s]) == THINGS[s], (seq, i)
+    assert len(owner) > 10
+
+
+def test_deterministic_and_prefix_stable(small_root, tmp_path):
+  a, b, c = (str(tmp_path / n) for n in "abc")
+  simulate.generate(a, "small", seed=0, frames=3, sequences=["04"], workers=1)
+  simulate.generate(b, "small", seed=0, frames=3, sequences=["04"], workers=1)
+  simulate.generate(c, "small", seed=1, frames=3, sequences=["04"], workers=1)
+  for t in range(3):
+    for sub, ext in (("velodyne", "bin"), ("labels", "label")):
+      name = os.path.join("sequences", "04", sub, f"{t:06d}.{ext}")
+      assert filecmp.cmp(os.path.join(a, name), os.path.join(b, name), shallow=False)
+      # A 3-frame run is the prefix of the 12-frame one (generated with 2 workers).
+      assert filecmp.cmp(os.path.join(a, name), os.path.join(small_root, name), shallow=False)
+  name = os.path.join("sequences", "04", "velodyne", "000000.bin")
+  assert not filecmp.cmp(os.path.join(a, name), os.path.join(c, name), shallow=False)
+
+
+def test_cli_and_pose_noise(small_root, tmp_path):
+  out = str(tmp_path / "noisy")
+  assert cli.main(["--out", out, "--preset", "small", "--frames", "4", "--sequences", "05",
+                   "--pose-noise", "0.05", "--workers", "1"]) == 0
+  d, ref = os.path.join(out, "sequences", "05"), os.path.join(small_root, "sequences", "05")
+  name = os.path.join("velodyne", "000003.bin")
+  assert filecmp.cmp(os.path.join(d, name), os.path.join(ref, name), shallow=False)
+  noisy, exact = kitti_io.read_poses(d), kitti_io.read_poses(ref)[:4]
+  np.testing.assert_allclose(noisy[0], exact[0], atol=1e-9)
+  assert np.abs(noisy[1:, :3, 3] - exact[1:, :3, 3]).max() > 1e-3
+  assert cli.main(["--out", out, "--preset", "small", "--sequences", "99"]) == 2
+
+
+def test_hdl64_and_livox_presets(tmp_path):
+  for preset, seq in (("hdl64", "08"), ("livox", "05")):
+    root = str(tmp_path / preset)
+    summary = simulate.generate(root, preset, seed=0, frames=2, sequences=[seq], workers=1)
+    assert summary["splits"]["val"] == [seq]
+    a, _, _ = _frame(root, seq, 0)
+    b, _, _ = _frame(root, seq, 1)
+    r = np.linalg.norm(a[:, :3], axis=1)
+    el = np.degrees(np.arcsin(a[:, 2] / r))
+    az = np.degrees(np.arctan2(a[:, 1], a[:, 0]))
+    if preset == "hdl64":
+      assert 80_000 < a.shape[0] <= 64 * 2048
+      assert el.min() > -25.5 and el.max() < 2.5 and np.ptp(az) > 350
+    else:
+      assert 10_000 < a.shape[0] <= 24_000
+      assert np.abs(az).max() < 36.0 and el.min() > -24.5 and el.max() < 12.5
+      # Non-repetitive: the next sweep samples other directions.
+      assert np.abs(np.sort(az)[:1000] - np.sort(np.degrees(np.arctan2(b[:, 1], b[:, 0])))[:1000]).max() > 0
+  assert set(simulate.DATASETS["hdl64"].sequences) == {f"{i:02d}" for i in range(22)}
+
+
+def test_moving_rule_and_stop_and_go():
+  w = world.build_world(np.random.default_rng(3), 100)
+  ag = w.agents
+  for t in (0, 50, 99):
+    assert (ag.moving(t) == (ag.speed[t] >= world.MOVING_SPEED)).all()
+    sem = w.dynamic_prims(t)["box"].sem
+    assert set(np.unique(sem).tolist()) <= {10, 18, 31, 252, 253, 258}
+  vehicles = np.isin(ag.sem, (world.CAR, world.TRUCK))
+  stop_and_go = vehicles & (ag.speed.min(0) < 0.1) & (ag.speed.max(0) > 2.0)
+  assert stop_and_go.sum() >= 3
+  assert w.ego_speed.max() <= 15.5 and w.ego_speed.min() >= 0.0

@@ -1,0 +1,138 @@
+"""Two-stage training: finite loss, exact resume, stage-2 freezing, data parallel, clear errors."""
+from __future__ import annotations
+
+import json
+import os
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from helpers import REPO_ROOT, run_cli, tiny_train_config
+from streammos_jax.training import checkpoint as ckpt_lib
+from streammos_jax.training.train_loop import TrainingError, train
+
+
+def _params(workdir: str, stage: int) -> dict:
+  _, step_dir = ckpt_lib.find_stage_dir(workdir, prefer_stage=stage)
+  raw, meta = ckpt_lib.restore_raw(step_dir.replace("/best/", "/latest/"))
+  return raw
+
+
+def _leaves(tree) -> dict:
+  return {jax.tree_util.keystr(k): np.asarray(v) for k, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+@pytest.fixture(scope="module")
+def straight(tiny_root, tmp_path_factory):
+  """Two stage-1 steps without interruption."""
+  workdir = str(tmp_path_factory.mktemp("straight"))
+  summary = train(tiny_train_config(tiny_root, 2), workdir, stage=1, progress=False)
+  return workdir, summary
+
+
+def test_two_steps_finite_loss_and_files(straight):
+  workdir, summary = straight
+  assert summary["steps"] == 2
+  assert np.isfinite(summary["final_metrics"]["loss"]) and summary["final_metrics"]["loss"] > 0
+  assert 0.0 <= summary["val_moving_iou"] <= 1.0 or np.isnan(summary["val_moving_iou"])
+  lines = [json.loads(l) for l in open(os.path.join(workdir, "metrics_stage1.jsonl"))]
+  assert {"loss", "lr", "grad_norm", "point", "aux"} <= set(lines[0])
+  assert any("val_moving_iou" in l for l in lines)
+  assert os.path.isfile(os.path.join(workdir, "config.json"))
+  assert os.listdir(os.path.join(workdir, "tensorboard", "stage1"))
+
+
+def test_resume_matches_straight_run(straight, tiny_root, tmp_path):
+  workdir_a, _ = straight
+  workdir_b = str(tmp_path / "resumed")
+  train(tiny_train_config(tiny_root, 1), workdir_b, stage=1, progress=False)   # stops after step 1
+  summary = train(tiny_train_config(tiny_root, 2), workdir_b, stage=1, progress=False)  # resumes at 1
+  assert summary["steps"] == 2
+  a, b = _leaves(_params(workdir_a, 1)), _leaves(_params(workdir_b, 1))
+  assert a.keys() == b.keys()
+  for k in a:
+    np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_same_seed_same_parameters(straight, tiny_root, tmp_path):
+  workdir_a, _ = straight
+  train(tiny_train_config(tiny_root, 2), str(tmp_path / "again"), stage=1, progress=False)
+  a, b = _leaves(_params(workdir_a, 1)), _leaves(_params(str(tmp_path / "again"), 1))
+  for k in a:
+    np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_stage2_trains_only_the_movable_head(straight, tiny_root, tmp_path):
+  import shutil
+  workdir = str(tmp_path / "two_stage")
+  shutil.copytree(straight[0], workdir)
+  train(tiny_train_config(tiny_root, 2), workdir, stage=2, progress=False)
+  s1, s2 = _leaves(_params(workdir, 1)), _leaves(_params(workdir, 2))
+  head = [k for k in s2 if "movable_head" in k]
+  assert head, "stage 2 has no movable_head parameters"
+  for k in s1:
+    if k.startswith("['params']") or k.startswith("['batch_stats']"):
+      np.testing.assert_array_equal(s1[k], s2[k], err_msg=f"frozen {k} changed in stage 2")
+  changed = [k for k in head if k.startswith("['params']") and
+             not np.array_equal(s2[k], _init_head(tiny_root)[k])]
+  assert changed, "stage 2 did not change the movable head"
+
+
+def _init_head(tiny_root):
+  from streammos_jax.training import optim
+  from streammos_jax.training.train_step import create_state, stage_config
+  c = stage_config(tiny_train_config(tiny_root, 2), 2)
+  state, _ = create_state(c, 2, optim.lr_schedule(0.1, 2, 2, 0.01, 1, 0.1), jax.random.PRNGKey(c.seed))
+  return _leaves({"params": state.params})
+
+
+def test_missing_stage1_checkpoint_is_one_line_error(tiny_root, tmp_path):
+  with pytest.raises(TrainingError, match="no stage-1 checkpoint"):
+    train(tiny_train_config(tiny_root, 1), str(tmp_path / "empty"), stage=2, progress=False)
+  r = run_cli(["train.py", "--stage", "2", "--config", "configs/tiny.py", "--workdir", str(tmp_path / "e2"),
+               f"--config.data.root={tiny_root}", "--config.data.train_sequences=('00',)",
+               "--config.data.val_sequences=('02',)", "--noprogress"])
+  assert r.returncode != 0
+  err = r.stderr.strip().splitlines()
+  assert len(err) == 1 and "no stage-1 checkpoint" in err[0] and "Traceback" not in r.stderr, r.stderr
+
+
+def test_bad_config_key_is_one_line_error(tmp_path):
+  r = run_cli(["train.py", "--config", "configs/tiny.py", "--workdir", str(tmp_path), "--config.train.nope=1"])
+  assert r.returncode != 0
+  err = r.stderr.strip().splitlines()
+  assert len(err) == 1 and "nope" in err[0] and "Traceback" not in r.stderr, r.stderr
+
+
+def test_two_devices_match_one_device(tiny_root):
+  """One train step on a 2-device mesh (forced CPU devices) equals the single-device step."""
+  script = textwrap.dedent(f"""
+    import sys, jax, numpy as np
+    sys.path.insert(0, {REPO_ROOT!r}); sys.path.insert(0, {os.path.join(REPO_ROOT, 'tests')!r})
+    assert jax.device_count() == 2, jax.devices()
+    from helpers import tiny_train_config
+    from streammos_jax.data.dataset import SemanticKittiSequences
+    from streammos_jax.data.loader import TrainLoader
+    from streammos_jax.training import optim
+    from streammos_jax.training.train_step import create_state, make_train_step, jit_train_step, put_batch
+    c = tiny_train_config({tiny_root!r}, 1)
+    ds = SemanticKittiSequences(c.data.root, list(c.data.train_sequences), c)
+    batch = TrainLoader(ds, 2, seed=0, num_workers=1).make_batch(0)
+    sched = optim.lr_schedule(0.02, 10, 5, 0.01, 1, 0.1)
+    out = []
+    for devs in (jax.devices()[:1], jax.devices()):
+      mesh = jax.sharding.Mesh(np.array(devs), ("data",))
+      state, tx = create_state(c, 1, sched, jax.random.PRNGKey(0))
+      step = jit_train_step(make_train_step(c, 1, tx, sched), mesh)
+      new, metrics = step(state, put_batch(batch, mesh))
+      out.append((jax.device_get(new.params), float(metrics["loss"])))
+    (p1, l1), (p2, l2) = out
+    assert abs(l1 - l2) < 1e-4 * max(1, abs(l1)), (l1, l2)
+    d = max(float(np.max(np.abs(a - b))) for a, b in zip(jax.tree_util.tree_leaves(p1), jax.tree_util.tree_leaves(p2)))
+    assert d < 1e-4, d
+    print("OK", l1, l2, d)
+  """)
+  r = run_cli(["-c", script], env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+  assert r.returncode == 0 and "OK" in r.stdout, r.stdout + r.stderr
