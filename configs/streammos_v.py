@@ -63,6 +63,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.model.head_hidden = (96, 64)
   c.model.dropout = 0.2
   c.model.head2 = False               # movable head; stage 2 turns it on
+  c.model.freeze_stage1 = False       # stage 2: all but the movable head in inference mode
   c.model.dtype = "float32"
 
   c.train = ml_collections.ConfigDict()

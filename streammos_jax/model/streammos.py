@@ -194,12 +194,17 @@ def stream_step(config, params, batch_stats, memory: Array, window, train: bool,
 
 
 def stream_scan(config, params, batch_stats, memory: Array, windows, train: bool,
-                rng: Optional[Array] = None):
+                rng: Optional[Array] = None, unroll=None):
   """Streams T windows (`feats_BxTxFxPx7`, `valid_BxTxFxP`) with jax.lax.scan.
 
   Carries (memory, batch_stats); window t uses dropout rng fold_in(rng, t). Returns outputs with
   a T axis after B, named accordingly (motion_BxTxPx3, movable_BxTxPx3, aux_BxTx3xHxWx3,
   aux_cell_BxTxP; see `scan_key`), the final memory and the final batch_stats.
+
+  unroll (lax.scan's): default full unroll when train, 1 (rolled) otherwise. On XLA:CPU the
+  backward pass of a rolled scan over this network is ~18x slower (47.6 s against 2.7 s for
+  the small config, B=4, T=3: convolution gradients inside the while loop lose the fast path),
+  and training runs are short (T = data.run_length); long eval streams stay rolled.
   """
   feats = jnp.moveaxis(jnp.asarray(windows["feats_BxTxFxPx7"], jnp.float32), 1, 0)
   valid = jnp.moveaxis(jnp.asarray(windows["valid_BxTxFxP"]), 1, 0)
@@ -214,7 +219,10 @@ def stream_scan(config, params, batch_stats, memory: Array, windows, train: bool
                                train, jax.random.fold_in(rng, t))
     return (mem, bs), out
 
-  (mem, bs), outs = jax.lax.scan(body, (memory, batch_stats), (feats, valid, t_idx))
+  if unroll is None:
+    unroll = True if train else 1
+  (mem, bs), outs = jax.lax.scan(body, (memory, batch_stats), (feats, valid, t_idx),
+                                 unroll=unroll)
   return {scan_key(k): jnp.moveaxis(x, 0, 1) for k, x in outs.items()}, mem, bs
 
 

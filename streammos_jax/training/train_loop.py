@@ -59,7 +59,8 @@ def validation_iou(config, params, batch_stats, dataset, max_frames: int) -> flo
   conf = np.zeros((3, 3), np.int64)
   for res in stream_predictions(config, {"params": params, "batch_stats": batch_stats}, dataset,
                                 max_frames=max_frames):
-    conf += confusion(res.raw_N, res.truth_N)
+    if res.truth_N is not None:
+      conf += confusion(res.raw_N, res.truth_N)
   return float(moving_iou(conf))
 
 

@@ -21,6 +21,7 @@ def stage_config(config, stage: int):
   c = config.copy_and_resolve_references()
   if stage == 2:
     c.model.head2 = True
+    c.model.freeze_stage1 = True  # the frozen network runs in inference mode (running BN stats, no dropout)
     c.train.epochs = c.stage2.epochs
     c.train.batch_size = c.stage2.batch_size
     c.train.decay_every_epochs = c.stage2.decay_every_epochs
@@ -68,10 +69,10 @@ def make_train_step(config, stage: int, tx: optax.GradientTransformation, schedu
     memory = model.initial_memory(params, config, b)
     windows = {"feats_BxTxFxPx7": batch["feats_BxTxFxPx7"], "valid_BxTxFxP": batch["valid_BxTxFxP"]}
     outputs, _, new_bs = model.stream_scan(config, params, batch_stats, memory, windows,
-                                           train=True, rng=rng, frozen_backbone=(stage == 2))
+                                           train=True, rng=rng)
     total, parts = 0.0, {}
     for t in range(run_length):
-      out_t = jax.tree_util.tree_map(lambda x: x[:, t], outputs)
+      out_t = {k.replace("_BxT", "_B"): v[:, t] for k, v in outputs.items()}
       loss_t, parts_t = loss_window(out_t, _window(batch, t), config.train)
       total = total + loss_t / run_length
       for k, v in parts_t.items():
@@ -85,7 +86,7 @@ def make_train_step(config, stage: int, tx: optax.GradientTransformation, schedu
     (loss, (new_bs, parts)), grads = grad_fn(state.params, state.batch_stats, batch, step_rng, mask)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), "lr": schedule(state.step), **parts}
+    metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), "lr": schedule(state.step), **parts}
     new_state = state.replace(params=params, batch_stats=new_bs, opt_state=opt_state,
                               step=state.step + 1, rng=rng)
     return new_state, metrics
