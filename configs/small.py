@@ -21,9 +21,9 @@ def get_config():
   c.sensor.rv_height = 32
   c.sensor.rv_width = 1024
   c.data.synthetic_preset = "small"
-  c.data.train_sequences = ["00", "01", "02", "03"]
-  c.data.val_sequences = ["04"]
-  c.data.test_sequences = ["05"]
+  c.data.train_sequences = ("00", "01", "02", "03")
+  c.data.val_sequences = ("04",)
+  c.data.test_sequences = ("05",)
   c.data.points_per_frame = 12_000
   c.data.eval_points = 32_768         # a 32 x 1024 sensor returns at most 32,768 points
   c.data.num_workers = 2

@@ -29,9 +29,9 @@ def get_config() -> ml_collections.ConfigDict:
   c.data = ml_collections.ConfigDict()
   c.data.root = "data/synthetic"
   c.data.synthetic_preset = "hdl64"   # used only when root is missing and is the default synthetic root
-  c.data.train_sequences = ["00", "01", "02", "03", "04", "05", "06", "07", "09", "10"]
-  c.data.val_sequences = ["08"]
-  c.data.test_sequences = [f"{i:02d}" for i in range(11, 22)]
+  c.data.train_sequences = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
+  c.data.val_sequences = ("08",)
+  c.data.test_sequences = tuple(f"{i:02d}" for i in range(11, 22))
   c.data.num_past_frames = 2        # N; the network sees N + 1 frames
   c.data.points_per_frame = 130_000 # training resample size V
   c.data.eval_points = 160_000      # evaluation pad size
@@ -64,7 +64,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.model.dropout = 0.2
   c.model.head2 = False               # movable head; stage 2 turns it on
   c.model.freeze_stage1 = False       # stage 2: all but the movable head in inference mode
-  c.model.dtype = "float32"
+  c.model.scan_unroll = None          # None: unrolled in training (fast convolution gradients on XLA:CPU)
 
   c.train = ml_collections.ConfigDict()
   c.train.batch_size = 6

@@ -21,6 +21,7 @@ def get_config():
   c.model.ffn = 16
   c.model.decoder = (16, 8)
   c.model.head_hidden = (8, 8)
+  c.model.scan_unroll = 1             # rolled scan: compiles faster (runtime does not matter here)
   c.train.batch_size = 2
   c.train.epochs = 1
   c.train.max_steps = 2

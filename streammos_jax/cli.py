@@ -47,6 +47,18 @@ def _fail(msg: str) -> int:
   return 1
 
 
+def enable_compilation_cache() -> None:
+  """A persistent XLA cache (JAX_COMPILATION_CACHE_DIR, else ~/.cache/streammos-jax/xla): a resumed
+  or repeated run skips the minute of compilation that the network costs on a CPU."""
+  import jax
+  from absl import logging as absl_logging
+  absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every save at INFO
+  cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(
+      os.path.expanduser("~"), ".cache", "streammos-jax", "xla")
+  jax.config.update("jax_compilation_cache_dir", cache)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def ensure_data(config) -> None:
   """Generates the simulator's data set when the config points at the absent default root."""
   root = config.data.root
@@ -54,7 +66,8 @@ def ensure_data(config) -> None:
     return
   if os.path.normpath(root) != os.path.normpath("data/synthetic") and not root.endswith("synthetic"):
     from streammos_jax.data.kitti_io import DataError
-    raise DataError(f"{root}: no sequences/ folder (point --config.data.root at SemanticKITTI)")
+    raise DataError(f"{root}: no sequences/ folder (give the SemanticKITTI root: "
+                    f"--config.data.root for train.py, --data-root for evaluate.py)")
   from streammos_jax.synthetic.simulate import generate
   print(f"generating the simulator's '{config.data.synthetic_preset}' data set into {root} ...", flush=True)
   generate(root, preset=config.data.synthetic_preset, seed=0)
@@ -62,6 +75,7 @@ def ensure_data(config) -> None:
 
 def run_train(config, workdir: str, stage: int, progress: bool) -> int:
   from streammos_jax.training.train_loop import train
+  enable_compilation_cache()
   try:
     ensure_data(config)
     summary = train(config, workdir, stage=stage, progress=progress)
@@ -105,6 +119,7 @@ class _nullcontext:
 
 def run_evaluate(args) -> int:
   """evaluate.py's body: load, stream, vote, score, write; one-line errors for bad input."""
+  enable_compilation_cache()
   try:
     from streammos_jax.data.dataset import SemanticKittiSequences
     from streammos_jax.evaluation.checkpoint_loading import load_model

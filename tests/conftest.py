@@ -10,6 +10,20 @@ from streammos_jax.data import kitti_io
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
+
+def pytest_configure(config):
+  """One persistent XLA compilation cache for the session (and its subprocesses): the tests train
+  the same tiny network several times, and compiling it once is what keeps the suite short."""
+  import tempfile
+  import jax
+  cache = os.environ.get("STREAMMOS_TEST_JAX_CACHE") or tempfile.mkdtemp(prefix="streammos-jax-cache-")
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = cache
+  os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+  os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+  jax.config.update("jax_compilation_cache_dir", cache)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
 # A realistic, non-identity LiDAR-to-camera transform (KITTI-like axes swap + offset).
 TR_4x4 = np.array([[0.0, -1.0, 0.0, -0.01],
                    [0.0, 0.0, -1.0, -0.05],

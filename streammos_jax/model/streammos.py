@@ -220,6 +220,8 @@ def stream_scan(config, params, batch_stats, memory: Array, windows, train: bool
     return (mem, bs), out
 
   if unroll is None:
+    unroll = config.model.get("scan_unroll", None)
+  if unroll is None:
     unroll = True if train else 1
   (mem, bs), outs = jax.lax.scan(body, (memory, batch_stats), (feats, valid, t_idx),
                                  unroll=unroll)

@@ -1,0 +1,85 @@
+"""CLI: `python -m streammos_jax.experiments --table TABLE ...` (see docs/PROTOCOL.md)."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from streammos_jax.experiments import variants as V
+
+TABLE_CHOICES = tuple(V.TABLES) + ("all", "memory_probe")
+
+
+def _int_list(text: str) -> list[int]:
+  """'1-16' or '1,2,4,-1'."""
+  try:
+    if "-" in text.strip()[1:] and "," not in text:
+      lo, hi = text.split("-", 1)
+      return list(range(int(lo), int(hi) + 1))
+    return [int(x) for x in text.split(",") if x.strip()]
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected e.g. 1-16 or 1,2,4,-1, got {text!r}") from None
+
+
+def parse_args(argv):
+  ap = argparse.ArgumentParser(prog="python -m streammos_jax.experiments",
+                               description="Train and evaluate the paper's ablation variants; memory probes.")
+  ap.add_argument("--table", required=True, choices=TABLE_CHOICES)
+  ap.add_argument("--config", default="configs/small.py")
+  ap.add_argument("--workdir", default="runs/experiments")
+  ap.add_argument("--set", action="append", nargs="+", default=[], metavar="KEY=VALUE",
+                  help="config overrides for every variant (the variant's own overrides win)")
+  ap.add_argument("--variants", default=None, help="comma-separated variant names (default: all)")
+  ap.add_argument("--split", default="val", choices=("val", "test"))
+  ap.add_argument("--max-frames", type=int, default=-1, help="evaluate only the first frames (smoke runs)")
+  ap.add_argument("--no-progress", action="store_true")
+  probe = ap.add_argument_group("memory_probe")
+  probe.add_argument("--checkpoint", default=None, help="a trained model folder (memory_probe)")
+  probe.add_argument("--stage", type=int, default=None, choices=(1, 2))
+  probe.add_argument("--seq", default=None, help="sequence of the gradient probe (default: first of --split)")
+  probe.add_argument("--ks", type=_int_list, default=list(range(1, 17)), help="gradient probe k (default 1-16)")
+  probe.add_argument("--reset-ks", type=_int_list, default=[1, 2, 4, 8, 16, -1],
+                     help="reset probe k (-1: never; default 1,2,4,8,16,-1)")
+  probe.add_argument("--num-targets", type=int, default=8)
+  probe.add_argument("--out", default=None, help="default: WORKDIR/memory_probe/<checkpoint name>")
+  return ap.parse_args(argv)
+
+
+def main(argv=None) -> int:
+  args = parse_args(argv)
+  overrides = [s for group in args.set for s in group]
+  from streammos_jax import cli
+  cli.enable_compilation_cache()
+  progress = not args.no_progress
+  try:
+    if args.table == "memory_probe":
+      if not args.checkpoint:
+        raise cli.ConfigError("--table memory_probe needs --checkpoint (a trained model folder)")
+      from streammos_jax.experiments import memory_probe
+      out = args.out or os.path.join(args.workdir, "memory_probe",
+                                     os.path.basename(os.path.normpath(args.checkpoint)))
+      result = memory_probe.run(args.checkpoint, out, overrides, args.split, args.seq, args.ks, args.reset_ks,
+                                args.num_targets, args.stage, args.max_frames, progress)
+      print(result["markdown"])
+      print(f"wrote {out}/memory_probe.json, memory_probe.md, " + ", ".join(os.path.basename(p) for p in result["plots"]))
+      return 0
+    from streammos_jax.config import load_config
+    from streammos_jax.experiments import runner
+    base = load_config(args.config)
+    names = [n.strip() for n in args.variants.split(",") if n.strip()] if args.variants else None
+    tables = list(V.TABLES) if args.table == "all" else [args.table]
+    if names and len(tables) > 1:
+      raise cli.ConfigError("--variants needs a single --table")
+    for table in tables:
+      summary = runner.run_table(base, args.workdir, table, overrides, names, args.split, args.max_frames,
+                                 progress, config_path=args.config)
+      print(runner.format_markdown(summary))
+      print(f"wrote {os.path.join(args.workdir, table)}/results.json, results.md")
+  except cli.user_errors() + (ValueError,) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

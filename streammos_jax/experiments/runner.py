@@ -1,0 +1,287 @@
+"""Trains and evaluates the variants of a table; writes results.json and results.md (issue 6).
+
+Layout under `workdir`:
+  models.json                      training fingerprint -> model folder (shared trainings)
+  <table>/<variant>/               the model folder of the first variant that trained it
+                                   (stage1/, stage2/, train_stage{N}.json) and result.json
+  <table>/results.json, results.md
+
+Resumable: a variant with result.json is skipped (its row read back); a stage with
+train_stage{N}.json is not retrained; an interrupted training resumes from its checkpoint.
+Variants whose configs differ only in the `eval` group share one trained network (fingerprint
+of the config without `eval`), across tables too: the default network is trained once.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import platform
+import time
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from streammos_jax import cli
+from streammos_jax.experiments import variants as V
+
+
+def variant_config(base, variant: V.Variant, overrides: Sequence[str] = ()):
+  """The base config with the user's `--set` overrides, then the variant's (the variant wins)."""
+  config = base.copy_and_resolve_references()
+  cli.apply_overrides(config, list(overrides))
+  cli.apply_overrides(config, list(variant.overrides))
+  return config
+
+
+def train_fingerprint(config) -> str:
+  """Hash of everything that shapes training (the config without its `eval` group)."""
+  d = config.to_dict()
+  d.pop("eval", None)
+  text = json.dumps(d, sort_keys=True, default=str)
+  return hashlib.sha1(text.encode()).hexdigest()[:16]
+
+
+def _read_json(path: str, default=None):
+  if not os.path.isfile(path):
+    return default
+  with open(path) as f:
+    return json.load(f)
+
+
+def _write_json(path: str, obj) -> None:
+  os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+  tmp = path + ".tmp"
+  with open(tmp, "w") as f:
+    json.dump(obj, f, indent=2, sort_keys=True, default=float)
+  os.replace(tmp, path)
+
+
+def ensure_model(config, workdir: str, table: str, variant: V.Variant, progress: bool = True) -> dict:
+  """Trains (or finds) the variant's network: stage 1, and stage 2 when the variant needs it.
+
+  Returns {'model_dir', 'fingerprint', 'stages': {N: train summary}, 'shared': bool}.
+  """
+  from streammos_jax.training.train_loop import train
+  index_path = os.path.join(workdir, "models.json")
+  index = _read_json(index_path, {})
+  fp = train_fingerprint(config)
+  own_dir = os.path.join(workdir, table, variant.name)
+  model_dir = index.get(fp, own_dir)
+  if fp not in index:
+    index[fp] = model_dir
+    _write_json(index_path, index)
+  stages = {}
+  for stage in ([1, 2] if variant.stage2 else [1]):
+    done_path = os.path.join(model_dir, f"train_stage{stage}.json")
+    summary = _read_json(done_path)
+    if summary is None:
+      resumed = os.path.isdir(os.path.join(model_dir, f"stage{stage}", "latest"))
+      t0 = time.time()
+      summary = train(config, model_dir, stage=stage, progress=progress)
+      summary["resumed"] = resumed   # wall_s then covers only the part after the resume
+      summary["call_wall_s"] = time.time() - t0
+      _write_json(done_path, summary)
+    stages[stage] = summary
+  return {"model_dir": model_dir, "fingerprint": fp, "stages": stages,
+          "shared": os.path.normpath(model_dir) != os.path.normpath(own_dir)}
+
+
+def instance_only_tap(config, results: Iterator, acc) -> Iterator:
+  """Passes FrameResults through while scoring 'I': instance voting on the raw labels, no VBV.
+
+  Own long-term memory, filled as evaluate() fills its own (raw labels, or the refined 'I'
+  labels when eval.memory_stores is 'refined'), reset at every sequence start.
+  """
+  from streammos_jax.evaluation import voting
+  e = config.eval
+  memory = voting.LongTermMemory(e.memory_frames)
+  prev_seq = None
+  for res in results:
+    if res.seq != prev_seq:
+      memory.reset()
+      prev_seq = res.seq
+    mem_xyz, mem_labels = memory.get(res.pose_4x4)
+    lab_N = voting.instance_vote(res.xyz_Nx3, res.raw_N, res.movable_N, mem_xyz, mem_labels,
+                                 eps=e.dbscan_eps, min_samples=e.dbscan_min_samples,
+                                 min_cluster_points=e.min_cluster_points, bottom_raise=e.box_bottom_raise)
+    stored = res.raw_N if e.memory_stores == "raw" else lab_N
+    seen = res.raw_N > 0
+    memory.push(res.xyz_Nx3[seen], stored[seen], res.pose_4x4)
+    if res.truth_N is not None:
+      acc.add(res.seq, lab_N, res.truth_N)
+    yield res
+
+
+def split_dataset(config, split: str):
+  from streammos_jax.data.dataset import SemanticKittiSequences
+  seqs = list(config.data[f"{split}_sequences"])
+  return SemanticKittiSequences(config.data.root, seqs, config), seqs
+
+
+def evaluate_network(config, model_dir: str, stage: int, split: str = "val", max_frames: int = -1,
+                     with_instance_only: bool = False, progress: bool = True) -> dict:
+  """Evaluates the model folder's best (else latest) checkpoint of `stage` with `config`'s eval
+  settings (the checkpoint's own config is only used for the shape check)."""
+  from streammos_jax.evaluation.checkpoint_loading import load_model
+  from streammos_jax.evaluation.inference import stream_predictions
+  from streammos_jax.evaluation.metric import IoUAccumulator
+  from streammos_jax.evaluation.run import evaluate
+  from streammos_jax.training.train_step import stage_config
+  _, variables, stage, step_dir = load_model(model_dir, stage=stage)
+  config = stage_config(config, stage)
+  dataset, seqs = split_dataset(config, split)
+  results, acc = None, None
+  if with_instance_only:
+    acc = IoUAccumulator()
+    results = instance_only_tap(config, stream_predictions(
+        config, variables, dataset, max_frames=max_frames, reset_every=config.eval.reset_memory_every), acc)
+  t0 = time.time()
+  out = evaluate(config, variables, dataset, max_frames=max_frames, progress=progress, results=results)
+  out["eval_wall_s"] = time.time() - t0
+  if acc is not None and out.get("labelled"):
+    out["moving_iou"]["I"] = acc.overall()
+    out["per_sequence"]["I"] = acc.per_sequence()
+  out.update({"checkpoint": step_dir, "stage": stage, "sequences": seqs})
+  return out
+
+
+def evaluate_baseline(config, split: str = "val", max_frames: int = -1, progress: bool = True) -> dict:
+  """The non-learned distance baseline: offsets and threshold chosen on val, scored on `split`."""
+  from streammos_jax.evaluation import baseline
+  from streammos_jax.evaluation.run import evaluate
+  config = config.copy_and_resolve_references()
+  config.model.head2 = False
+  t0 = time.time()
+  val_ds, _ = split_dataset(config, "val")
+  offsets, threshold, scores = baseline.select_params(config, val_ds, max_frames=max_frames)
+  select_s = time.time() - t0
+  dataset, seqs = split_dataset(config, split)
+  t0 = time.time()
+  out = evaluate(config, None, dataset, max_frames=max_frames, progress=progress,
+                 results=baseline.baseline_predictions(config, dataset, threshold, offsets=offsets,
+                                                       max_frames=max_frames))
+  out.update({"eval_wall_s": time.time() - t0, "select_wall_s": select_s, "offsets": list(offsets),
+              "threshold_m": threshold, "val_moving_iou": scores[(offsets, threshold)], "sequences": seqs})
+  return out
+
+
+def _finite(x) -> float | None:
+  return float(x) if x is not None and math.isfinite(float(x)) else None
+
+
+def run_variant(base, workdir: str, table: str, variant: V.Variant, overrides: Sequence[str] = (),
+                split: str = "val", max_frames: int = -1, progress: bool = True) -> dict:
+  """One row: trains what is missing, evaluates, writes <table>/<variant>/result.json."""
+  path = os.path.join(workdir, table, variant.name, "result.json")
+  row = _read_json(path)
+  if row is not None:
+    row["skipped"] = True
+    return row
+  config = variant_config(base, variant, overrides)
+  cli.ensure_data(config)
+  row = {"table": table, "variant": variant.name, "kind": variant.kind, "overrides": list(variant.overrides),
+         "user_overrides": list(overrides), "report": variant.report, "paper_iou": variant.paper_iou,
+         "paper_note": variant.paper_note, "split": split, "default": variant.default}
+  if variant.kind == "baseline":
+    ev = evaluate_baseline(config, split, max_frames, progress)
+    row.update({"train_wall_s": ev["select_wall_s"], "train_steps": 0, "model_dir": None,
+                "baseline": {k: ev[k] for k in ("offsets", "threshold_m", "val_moving_iou")}})
+    report = "raw"   # the baseline itself; its voxel-voted labels are in iou['V']
+  else:
+    model = ensure_model(config, workdir, table, variant, progress)
+    stage = 2 if variant.stage2 else 1
+    ev = evaluate_network(config, model["model_dir"], stage, split, max_frames,
+                          with_instance_only=variant.report == "I", progress=progress)
+    wall = sum(float(s.get("wall_s", float("nan"))) for s in model["stages"].values())
+    row.update({"train_wall_s": wall, "train_steps": {k: s.get("steps") for k, s in model["stages"].items()},
+                "resumed": any(s.get("resumed") for s in model["stages"].values()),
+                "model_dir": model["model_dir"], "fingerprint": model["fingerprint"],
+                "shared_model": model["shared"], "checkpoint": ev["checkpoint"],
+                "best_val_moving_iou": {k: s.get("best_val_moving_iou") for k, s in model["stages"].items()}})
+    report = variant.report
+  iou = ev.get("moving_iou", {})
+  t = ev["timing_ms"]
+  row.update({"iou": {k: _finite(v) for k, v in iou.items()}, "iou_reported": _finite(iou.get(report)),
+              "ms_per_frame": _finite(t["frame_median"]), "network_ms": _finite(t["network_median"]),
+              "voting_ms": _finite(t["voting_median"]), "frames": ev["frames"],
+              "eval_wall_s": ev["eval_wall_s"], "sequences": ev["sequences"], "skipped": False})
+  _write_json(path, row)
+  return row
+
+
+def machine() -> dict:
+  import jax
+  return {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
+          "jax": jax.__version__, "backend": jax.default_backend(),
+          "devices": [str(d) for d in jax.devices()]}
+
+
+def run_table(base, workdir: str, table: str, overrides: Sequence[str] = (), names: list[str] | None = None,
+              split: str = "val", max_frames: int = -1, progress: bool = True,
+              variants: Sequence[V.Variant] | None = None, config_path: str | None = None) -> dict:
+  """Every (selected) variant of `table`; writes and returns <table>/results.json's content.
+
+  `variants` replaces the table's own list (tests, custom studies).
+  """
+  chosen = V.select(tuple(variants) if variants is not None else V.table(table), names)
+  rows = []
+  out_dir = os.path.join(workdir, table)
+  summary = {"table": table, "config": config_path or base.get("name", ""), "split": split,
+             "overrides": list(overrides), "max_frames": max_frames, "machine": machine(), "rows": rows}
+  for variant in chosen:
+    if progress:
+      print(f"[{table}] {variant.name}: {' '.join(variant.overrides) or '(base config)'}", flush=True)
+    rows.append(run_variant(base, workdir, table, variant, overrides, split, max_frames, progress))
+    write_outputs(out_dir, summary)
+  write_outputs(out_dir, summary)
+  return summary
+
+
+def write_outputs(out_dir: str, summary: dict) -> None:
+  _write_json(os.path.join(out_dir, "results.json"), summary)
+  with open(os.path.join(out_dir, "results.md"), "w") as f:
+    f.write(format_markdown(summary) + "\n")
+
+
+def _fmt(x, spec: str) -> str:
+  return "—" if x is None or (isinstance(x, float) and not math.isfinite(x)) else format(x, spec)
+
+
+def _steps(row: dict) -> str:
+  s = row.get("train_steps")
+  if isinstance(s, dict):
+    return "+".join(str(v) for _, v in sorted(s.items()))
+  return str(s or 0)
+
+
+def format_markdown(summary: dict) -> str:
+  """The table: variant | paper SemanticKITTI val IoU | ours (simulator) IoU | train wall s | ms/frame | notes."""
+  split = summary.get("split", "val")
+  lines = [f"### {summary['table']} (simulator {split} split; config {summary['config']}"
+           + (f"; --set {' '.join(summary['overrides'])}" if summary.get("overrides") else "") + ")", "",
+           f"| variant | paper SemanticKITTI val IoU | ours (simulator, {split}) IoU | train wall s | "
+           f"ms/frame | notes |", "|---|---:|---:|---:|---:|---|"]
+  for r in summary["rows"]:
+    iou = r.get("iou_reported")
+    ours = "—" if iou is None else f"{100 * iou:.1f}"
+    report = "raw" if r.get("kind") == "baseline" else r["report"]
+    notes = [f"{report}", f"{_steps(r)} steps"]
+    if r.get("kind") == "baseline":
+      b = r["baseline"]
+      notes = ["raw", f"offsets {','.join(map(str, b['offsets']))}, {b['threshold_m']:g} m (chosen on val)"]
+      if r["iou"].get("V") is not None:
+        notes.append(f"with VBV {100 * r['iou']['V']:.1f}")
+    if r.get("shared_model"):
+      notes.append("shares a trained network")
+    if r.get("paper_note"):
+      notes.append(r["paper_note"])
+    lines.append(f"| {r['variant']} | {_fmt(r.get('paper_iou'), '.1f')} | {ours} | "
+                 f"{_fmt(r.get('train_wall_s'), '.0f')} | {_fmt(r.get('ms_per_frame'), '.1f')} | "
+                 f"{'; '.join(notes)} |")
+  m = summary.get("machine", {})
+  lines += ["", f"IoU: moving IoU (%) of the reported output (raw / V = voxel voting / VI = voxel + "
+            f"instance voting / I = instance voting alone). ms/frame: median whole-frame time of the "
+            f"streamed evaluation (network + voting). Machine: {m.get('cpus')} CPUs, {m.get('backend')}."]
+  return "\n".join(lines)
