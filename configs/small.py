@@ -34,8 +34,8 @@ def get_config():
   c.model.decoder = (64, 32)
   c.model.head_hidden = (48, 32)
   c.train.batch_size = 4
-  c.train.epochs = 12
-  c.train.decay_every_epochs = 5
+  c.train.epochs = 3
+  c.train.decay_every_epochs = 2
   c.train.checkpoint_every = 100
   c.stage2.epochs = 3
   c.stage2.batch_size = 4

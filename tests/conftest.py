@@ -15,6 +15,11 @@ def pytest_configure(config):
   """One persistent XLA compilation cache for the session (and its subprocesses): the tests train
   the same tiny network several times, and compiling it once is what keeps the suite short."""
   import tempfile
+  # Two CPU devices for the whole session (before JAX starts its backend): training runs data
+  # parallel over both, and the data-parallel test compares that with one device.
+  flags = os.environ.get("XLA_FLAGS", "")
+  if "xla_force_host_platform_device_count" not in flags:
+    os.environ["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=2").strip()
   import jax
   cache = os.environ.get("STREAMMOS_TEST_JAX_CACHE") or tempfile.mkdtemp(prefix="streammos-jax-cache-")
   os.environ["JAX_COMPILATION_CACHE_DIR"] = cache

@@ -54,6 +54,8 @@ def test_runner_skips_finished_variant(table_run):
   assert all(r["skipped"] for r in again["rows"])
   assert os.path.getmtime(path) == mtime
   assert [r["iou_reported"] for r in again["rows"]] == [r["iou_reported"] for r in first["rows"]]
+  with pytest.raises(ValueError, match="other settings"):   # a stale row is never mixed in
+    runner.run_table(base, workdir, "smoke", ["train.lr=0.01"], variants=TWO, progress=False)
 
 
 def test_eval_only_variants_share_the_network(tiny_root):
@@ -98,11 +100,12 @@ def _random_variables(cfg, seed: int = 0) -> dict:
 def probes(tiny_root):
   out = {}
   for fusion in ("deform", "none"):
-    cfg = tiny_train_config(tiny_root)
+    cfg = tiny_train_config(tiny_root, max_steps=1)   # the runner's network: its eval step is cached
     cfg.model.fusion = fusion
     ds = SemanticKittiSequences(tiny_root, ["00"], cfg)
+    # remat (the default) for the real probe; without it for 'none', whose gradient is zero either way
     out[fusion] = memory_probe.gradient_probe(cfg, _random_variables(cfg), ds, "00", ks=range(1, 4),
-                                              num_targets=2)
+                                              num_targets=2, remat=fusion != "none")
   return out
 
 

@@ -3,13 +3,12 @@ from __future__ import annotations
 
 import json
 import os
-import textwrap
 
 import jax
 import numpy as np
 import pytest
 
-from helpers import REPO_ROOT, run_cli, tiny_train_config
+from helpers import run_cli, tiny_train_config
 from streammos_jax.training import checkpoint as ckpt_lib
 from streammos_jax.training.train_loop import TrainingError, train
 
@@ -107,32 +106,24 @@ def test_bad_config_key_is_one_line_error(tmp_path):
 
 
 def test_two_devices_match_one_device(tiny_root):
-  """One train step on a 2-device mesh (forced CPU devices) equals the single-device step."""
-  script = textwrap.dedent(f"""
-    import sys, jax, numpy as np
-    sys.path.insert(0, {REPO_ROOT!r}); sys.path.insert(0, {os.path.join(REPO_ROOT, 'tests')!r})
-    assert jax.device_count() == 2, jax.devices()
-    from helpers import tiny_train_config
-    from streammos_jax.data.dataset import SemanticKittiSequences
-    from streammos_jax.data.loader import TrainLoader
-    from streammos_jax.training import optim
-    from streammos_jax.training.train_step import create_state, make_train_step, jit_train_step, put_batch
-    c = tiny_train_config({tiny_root!r}, 1)
-    ds = SemanticKittiSequences(c.data.root, list(c.data.train_sequences), c)
-    batch = TrainLoader(ds, 2, seed=0, num_workers=1).make_batch(0)
-    sched = optim.lr_schedule(0.02, 10, 5, 0.01, 1, 0.1)
-    out = []
-    for devs in (jax.devices()[:1], jax.devices()):
-      mesh = jax.sharding.Mesh(np.array(devs), ("data",))
-      state, tx = create_state(c, 1, sched, jax.random.PRNGKey(0))
-      step = jit_train_step(make_train_step(c, 1, tx, sched), mesh)
-      new, metrics = step(state, put_batch(batch, mesh))
-      out.append((jax.device_get(new.params), float(metrics["loss"])))
-    (p1, l1), (p2, l2) = out
-    assert abs(l1 - l2) < 1e-4 * max(1, abs(l1)), (l1, l2)
-    d = max(float(np.max(np.abs(a - b))) for a, b in zip(jax.tree_util.tree_leaves(p1), jax.tree_util.tree_leaves(p2)))
-    assert d < 1e-4, d
-    print("OK", l1, l2, d)
-  """)
-  r = run_cli(["-c", script], env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
-  assert r.returncode == 0 and "OK" in r.stdout, r.stdout + r.stderr
+  """One train step on the 2-device mesh (forced CPU devices, see conftest) equals one device."""
+  from streammos_jax.data.dataset import SemanticKittiSequences
+  from streammos_jax.data.loader import TrainLoader
+  from streammos_jax.training import optim
+  from streammos_jax.training.train_step import create_state, jit_train_step, make_train_step, put_batch
+  assert jax.device_count() == 2, jax.devices()
+  c = tiny_train_config(tiny_root, 1)
+  ds = SemanticKittiSequences(c.data.root, list(c.data.train_sequences), c)
+  batch = TrainLoader(ds, 2, seed=0, num_workers=1).make_batch(0)
+  sched = optim.lr_schedule(0.02, 10, 5, 0.01, 1, 0.1)
+  out = []
+  for devs in (jax.devices()[:1], jax.devices()):
+    mesh = jax.sharding.Mesh(np.array(devs), ("data",))
+    state, tx = create_state(c, 1, sched, jax.random.PRNGKey(0))
+    new, metrics = jit_train_step(make_train_step(c, 1, tx, sched), mesh)(state, put_batch(batch, mesh))
+    assert len(new.params["memory_embedding"].sharding.device_set) == len(devs)
+    out.append((jax.device_get(new.params), float(metrics["loss"])))
+  (p1, l1), (p2, l2) = out
+  assert abs(l1 - l2) < 1e-4 * max(1.0, abs(l1)), (l1, l2)
+  for a, b in zip(jax.tree_util.tree_leaves(p1), jax.tree_util.tree_leaves(p2)):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)

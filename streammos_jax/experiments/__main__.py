@@ -74,7 +74,7 @@ def main(argv=None) -> int:
       summary = runner.run_table(base, args.workdir, table, overrides, names, args.split, args.max_frames,
                                  progress, config_path=args.config)
       print(runner.format_markdown(summary))
-      print(f"wrote {os.path.join(args.workdir, table)}/results.json, results.md")
+      print(f"wrote {os.path.join(args.workdir, runner.table_dir(table, args.split))}/results.json, results.md")
   except cli.user_errors() + (ValueError,) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1

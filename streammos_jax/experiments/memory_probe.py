@@ -167,7 +167,7 @@ def format_markdown(grad: dict | None, reset: dict | None, header: str = "") -> 
   lines = [header, ""] if header else []
   if grad:
     lines += [f"Gradient probe (sequence {grad['seq']}, {len(grad['targets'])} target frames; "
-              f"mean loss {grad['loss_mean']:.4f})", "", "| k | mean ||dL_t/dm_{t-k}|| | std |", "|---:|---:|---:|"]
+              f"mean loss {grad['loss_mean']:.4f})", "", "| k | mean ‖dL_t / dm_{t-k}‖ | std |", "|---:|---:|---:|"]
     lines += [f"| {k} | {grad['grad_norm_mean'][k]:.3e} | {grad['grad_norm_std'][k]:.3e} |" for k in grad["ks"]]
     lines.append("")
   if reset:
@@ -181,6 +181,19 @@ def format_markdown(grad: dict | None, reset: dict | None, header: str = "") -> 
   return "\n".join(lines)
 
 
+def resolve_checkpoint(path: str) -> str:
+  """A model folder; a runner variant folder whose network lives elsewhere (shared training)
+  resolves to the model folder named in its result.json."""
+  has_stage = any(os.path.isdir(os.path.join(path, f"stage{n}")) for n in (1, 2))
+  result = os.path.join(path, "result.json")
+  if not has_stage and os.path.isfile(result):
+    with open(result) as f:
+      model_dir = json.load(f).get("model_dir")
+    if model_dir:
+      return model_dir
+  return path
+
+
 def run(checkpoint: str, out_dir: str, overrides: Sequence[str] = (), split: str = "val", seq: str | None = None,
         ks: Sequence[int] = range(1, 17), reset_ks: Sequence[int] = (1, 2, 4, 8, 16, -1), num_targets: int = 8,
         stage: int | None = None, max_frames: int = -1, progress: bool = True) -> dict:
@@ -188,7 +201,7 @@ def run(checkpoint: str, out_dir: str, overrides: Sequence[str] = (), split: str
   from streammos_jax import cli
   from streammos_jax.data.dataset import SemanticKittiSequences
   from streammos_jax.evaluation.checkpoint_loading import load_model
-  config, variables, stage, step_dir = load_model(checkpoint, stage=stage)
+  config, variables, stage, step_dir = load_model(resolve_checkpoint(checkpoint), stage=stage)
   cli.apply_overrides(config, list(overrides))
   cli.ensure_data(config)
   seqs = list(config.data[f"{split}_sequences"])

@@ -4,7 +4,7 @@ Layout under `workdir`:
   models.json                      training fingerprint -> model folder (shared trainings)
   <table>/<variant>/               the model folder of the first variant that trained it
                                    (stage1/, stage2/, train_stage{N}.json) and result.json
-  <table>/results.json, results.md
+  <table>/results.json, results.md   (<table>-test/ for --split test: same networks, test rows)
 
 Resumable: a variant with result.json is skipped (its row read back); a stage with
 train_stage{N}.json is not retrained; an interrupted training resumes from its checkpoint.
@@ -21,7 +21,6 @@ import platform
 import time
 from typing import Iterator, Sequence
 
-import numpy as np
 
 from streammos_jax import cli
 from streammos_jax.experiments import variants as V
@@ -68,8 +67,13 @@ def ensure_model(config, workdir: str, table: str, variant: V.Variant, progress:
   index = _read_json(index_path, {})
   fp = train_fingerprint(config)
   own_dir = os.path.join(workdir, table, variant.name)
-  model_dir = index.get(fp, own_dir)
-  if fp not in index:
+  if fp in index:
+    model_dir = index[fp]
+  else:
+    model_dir = own_dir
+    taken = {os.path.normpath(d) for d in index.values()}
+    if os.path.normpath(own_dir) in taken:   # the folder holds a network of another config
+      model_dir = f"{own_dir}-{fp[:8]}"
     index[fp] = model_dir
     _write_json(index_path, index)
   stages = {}
@@ -171,23 +175,34 @@ def _finite(x) -> float | None:
   return float(x) if x is not None and math.isfinite(float(x)) else None
 
 
+def table_dir(table: str, split: str) -> str:
+  """Results folder of a table: <table> for val, <table>-<split> otherwise (same trained networks)."""
+  return table if split == "val" else f"{table}-{split}"
+
+
 def run_variant(base, workdir: str, table: str, variant: V.Variant, overrides: Sequence[str] = (),
                 split: str = "val", max_frames: int = -1, progress: bool = True) -> dict:
   """One row: trains what is missing, evaluates, writes <table>/<variant>/result.json."""
-  path = os.path.join(workdir, table, variant.name, "result.json")
+  path = os.path.join(workdir, table_dir(table, split), variant.name, "result.json")
   row = _read_json(path)
   if row is not None:
+    made = (row.get("overrides"), row.get("user_overrides"), row.get("max_frames"))
+    want = (list(variant.overrides), list(overrides), max_frames)
+    if made != want:
+      raise ValueError(f"{path}: made with other settings (overrides, --set, max_frames) {made}, "
+                       f"now {want}; use another --workdir or delete the file")
     row["skipped"] = True
     return row
   config = variant_config(base, variant, overrides)
   cli.ensure_data(config)
   row = {"table": table, "variant": variant.name, "kind": variant.kind, "overrides": list(variant.overrides),
          "user_overrides": list(overrides), "report": variant.report, "paper_iou": variant.paper_iou,
-         "paper_note": variant.paper_note, "split": split, "default": variant.default}
+         "paper_note": variant.paper_note, "split": split, "max_frames": max_frames,
+         "default": variant.default}
   if variant.kind == "baseline":
     ev = evaluate_baseline(config, split, max_frames, progress)
-    row.update({"train_wall_s": ev["select_wall_s"], "train_steps": 0, "model_dir": None,
-                "baseline": {k: ev[k] for k in ("offsets", "threshold_m", "val_moving_iou")}})
+    row.update({"train_wall_s": None, "train_steps": 0, "model_dir": None,
+                "baseline": {k: ev[k] for k in ("offsets", "threshold_m", "val_moving_iou", "select_wall_s")}})
     report = "raw"   # the baseline itself; its voxel-voted labels are in iou['V']
   else:
     model = ensure_model(config, workdir, table, variant, progress)
@@ -227,7 +242,7 @@ def run_table(base, workdir: str, table: str, overrides: Sequence[str] = (), nam
   """
   chosen = V.select(tuple(variants) if variants is not None else V.table(table), names)
   rows = []
-  out_dir = os.path.join(workdir, table)
+  out_dir = os.path.join(workdir, table_dir(table, split))
   summary = {"table": table, "config": config_path or base.get("name", ""), "split": split,
              "overrides": list(overrides), "max_frames": max_frames, "machine": machine(), "rows": rows}
   for variant in chosen:
@@ -270,7 +285,8 @@ def format_markdown(summary: dict) -> str:
     notes = [f"{report}", f"{_steps(r)} steps"]
     if r.get("kind") == "baseline":
       b = r["baseline"]
-      notes = ["raw", f"offsets {','.join(map(str, b['offsets']))}, {b['threshold_m']:g} m (chosen on val)"]
+      notes = ["raw", f"offsets {','.join(map(str, b['offsets']))}, {b['threshold_m']:g} m "
+               f"(chosen on val in {b['select_wall_s']:.0f} s)"]
       if r["iou"].get("V") is not None:
         notes.append(f"with VBV {100 * r['iou']['V']:.1f}")
     if r.get("shared_model"):

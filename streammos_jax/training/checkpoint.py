@@ -80,18 +80,37 @@ def find_stage_dir(workdir: str, prefer_stage: int | None = None) -> tuple[int, 
 
 
 def _best_step(d: str, steps: list[int]) -> int:
-  mgr = ocp.CheckpointManager(d, options=_options(1, True), item_names=("state", "meta"))
-  best = mgr.best_step()
-  mgr.close()
+  try:
+    with _quiet_absl():
+      mgr = ocp.CheckpointManager(d, options=_options(1, True), item_names=("state", "meta"))
+      best = mgr.best_step()
+      mgr.close()
+  except Exception as e:  # a damaged metrics file: the checkpoint is unreadable
+    raise CheckpointError(f"{d}: unreadable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
   return best if best is not None else steps[-1]
+
+
+class _quiet_absl:
+  """Silences orbax's absl ERROR lines while we turn its failures into one CheckpointError."""
+
+  def __enter__(self):
+    import logging
+    self._logger = logging.getLogger("absl")
+    self._level = self._logger.level
+    self._logger.setLevel(logging.CRITICAL)
+
+  def __exit__(self, *exc):
+    self._logger.setLevel(self._level)
+    return False
 
 
 def restore_raw(step_dir: str) -> tuple[dict, dict]:
   """Restores a step folder without a target: ({'params', 'batch_stats', ...} as numpy, meta)."""
   try:
-    ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
-    out = ckptr.restore(os.path.abspath(step_dir), args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
+    with _quiet_absl():
+      ckptr = ocp.Checkpointer(ocp.CompositeCheckpointHandler())
+      out = ckptr.restore(os.path.abspath(step_dir), args=ocp.args.Composite(
+          state=ocp.args.StandardRestore(), meta=ocp.args.JsonRestore()))
   except Exception as e:  # orbax raises many types; the user needs the path and the reason
     raise CheckpointError(f"{step_dir}: unreadable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
   state = jax.tree_util.tree_map(np.asarray, out.state)
