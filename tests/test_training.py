@@ -35,7 +35,8 @@ def test_two_steps_finite_loss_and_files(straight):
   workdir, summary = straight
   assert summary["steps"] == 2
   assert np.isfinite(summary["final_metrics"]["loss"]) and summary["final_metrics"]["loss"] > 0
-  assert 0.0 <= summary["val_moving_iou"] <= 1.0 or np.isnan(summary["val_moving_iou"])
+  assert summary["val_metric"] == "val_moving_iou"
+  assert 0.0 <= summary["val_iou"] <= 1.0 or np.isnan(summary["val_iou"])
   lines = [json.loads(l) for l in open(os.path.join(workdir, "metrics_stage1.jsonl"))]
   assert {"loss", "lr", "grad_norm", "point", "aux"} <= set(lines[0])
   assert any("val_moving_iou" in l for l in lines)
@@ -68,6 +69,8 @@ def test_stage2_trains_only_the_movable_head(straight, tiny_root, tmp_path):
   workdir = str(tmp_path / "two_stage")
   shutil.copytree(straight[0], workdir)
   train(tiny_train_config(tiny_root, 2), workdir, stage=2, progress=False)
+  lines = [json.loads(l) for l in open(os.path.join(workdir, "metrics_stage2.jsonl"))]
+  assert any("val_movable_iou" in l for l in lines) and any("movable" in l for l in lines)
   s1, s2 = _leaves(_params(workdir, 1)), _leaves(_params(workdir, 2))
   head = [k for k in s2 if "movable_head" in k]
   assert head, "stage 2 has no movable_head parameters"

@@ -94,6 +94,7 @@ def voxel_keys(xyz_Nx3: np.ndarray, voxel_size: Sequence[float], crop_min: Seque
   hi = np.asarray(crop_max, np.float32)
   dims = _grid_dims(voxel_size, crop_min, crop_max)
   inside = np.all((xyz >= lo) & (xyz < hi), axis=1)
+  xyz = np.where(inside[:, None], xyz, lo)  # non-finite or outside points: a harmless stand-in
   idx = np.floor((xyz - lo) / np.asarray(voxel_size, np.float32)).astype(np.int64)
   np.clip(idx, 0, dims - 1, out=idx)
   keys = (idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2]

@@ -214,7 +214,7 @@ def run_variant(base, workdir: str, table: str, variant: V.Variant, overrides: S
                 "resumed": any(s.get("resumed") for s in model["stages"].values()),
                 "model_dir": model["model_dir"], "fingerprint": model["fingerprint"],
                 "shared_model": model["shared"], "checkpoint": ev["checkpoint"],
-                "best_val_moving_iou": {k: s.get("best_val_moving_iou") for k, s in model["stages"].items()}})
+                "best_val_iou": {k: s.get("best_val_iou") for k, s in model["stages"].items()}})
     report = variant.report
   iou = ev.get("moving_iou", {})
   t = ev["timing_ms"]

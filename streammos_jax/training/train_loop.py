@@ -52,16 +52,24 @@ def load_stage1_into(state, workdir: str):
   return state.replace(params=params, batch_stats=batch_stats), step_dir
 
 
-def validation_iou(config, params, batch_stats, dataset, max_frames: int) -> float:
-  """Moving IoU of the raw network on the validation frames (streamed, memory carried)."""
+def validation_iou(config, params, batch_stats, dataset, max_frames: int) -> dict[str, float]:
+  """Moving IoU of the raw network on the validation frames (streamed, memory carried), and with
+  head 2 the IoU of its movable class against the movable labels (what stage 2 selects on)."""
+  from streammos_jax.data.label_maps import movable_lut
   from streammos_jax.evaluation.inference import stream_predictions
   from streammos_jax.evaluation.metric import confusion, moving_iou
   conf = np.zeros((3, 3), np.int64)
+  conf_movable = np.zeros((3, 3), np.int64)
   for res in stream_predictions(config, {"params": params, "batch_stats": batch_stats}, dataset,
                                 max_frames=max_frames):
     if res.truth_N is not None:
       conf += confusion(res.raw_N, res.truth_N)
-  return float(moving_iou(conf))
+      if res.movable_N is not None:
+        conf_movable += confusion(res.movable_N, movable_lut(dataset.raw_labels(res.seq, res.idx)))
+  out = {"val_moving_iou": float(moving_iou(conf))}
+  if config.model.head2:
+    out["val_movable_iou"] = float(moving_iou(conf_movable))  # class 2 = movable
+  return out
 
 
 def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
@@ -123,9 +131,10 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
         bar.set_postfix(loss=f"{float(host['loss']):.3f}", sps=f"{host['samples_per_s']:.2f}")
       val_due = (epoch_end and (step // steps_per_epoch) % config.train.eval_every_epochs == 0) or is_last
       if val_due:
-        last_iou = validation_iou(config, state.params, state.batch_stats, val_ds, config.train.val_frames)
-        writer.write(step, {"val_moving_iou": last_iou})
-        bar.write(f"step {step}: validation moving IoU {100 * last_iou:.2f}")
+        val = validation_iou(config, state.params, state.batch_stats, val_ds, config.train.val_frames)
+        writer.write(step, val)
+        last_iou = val["val_movable_iou" if stage == 2 else "val_moving_iou"]
+        bar.write(f"step {step}: " + ", ".join(f"{k} {100 * v:.2f}" for k, v in val.items()))
         best_iou = max(best_iou, last_iou)
       if val_due or step % config.train.checkpoint_every == 0:
         ckpts.save(state, {"step": step, "stage": stage, "epoch": step / steps_per_epoch,
@@ -135,6 +144,7 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
     loader.close()
     writer.close()
     ckpts.close()
-  return {"stage": stage, "steps": step, "val_moving_iou": last_iou, "best_val_moving_iou": best_iou,
+  return {"stage": stage, "steps": step, "val_metric": "val_movable_iou" if stage == 2 else "val_moving_iou",
+          "val_iou": last_iou, "best_val_iou": best_iou,
           "wall_s": time.time() - t0, "data_wait_s": loader.wait_seconds,
           "final_metrics": {k: float(v) for k, v in jax.device_get(metrics).items()} if metrics else {}}
