@@ -114,3 +114,30 @@ def sample_root() -> str | None:
   path = os.environ.get("STREAMMOS_SAMPLE") or os.path.join(
       REPO_ROOT, "..", "shared", "data", "semantickitti-sample")
   return path if os.path.isdir(os.path.join(path, "sequences", "00")) else None
+
+
+@pytest.fixture(scope="session")
+def stage1_workdir(tiny_root, tmp_path_factory) -> str:
+  """Two stage-1 steps of the tiny config on the tiny sequences, without interruption."""
+  import sys
+  sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+  from helpers import tiny_train_config
+  from streammos_jax.training.train_loop import train
+  workdir = str(tmp_path_factory.mktemp("stage1"))
+  summary = train(tiny_train_config(tiny_root, 2), workdir, stage=1, progress=False)
+  with open(os.path.join(workdir, "summary.json"), "w") as f:
+    import json
+    json.dump(summary, f)
+  return workdir
+
+
+@pytest.fixture(scope="session")
+def two_stage_workdir(stage1_workdir, tiny_root, tmp_path_factory) -> str:
+  """stage1_workdir copied, then two stage-2 steps on it."""
+  import shutil
+  from helpers import tiny_train_config
+  from streammos_jax.training.train_loop import train
+  workdir = str(tmp_path_factory.mktemp("two_stage") / "ckpt")
+  shutil.copytree(stage1_workdir, workdir)
+  train(tiny_train_config(tiny_root, 2), workdir, stage=2, progress=False)
+  return workdir

@@ -10,23 +10,18 @@ import numpy as np
 import pytest
 
 from conftest import sample_root
-from helpers import run_cli, tiny_train_config
+from helpers import run_cli
 from streammos_jax.data import kitti_io
 from streammos_jax.data.dataset import SemanticKittiSequences
 from streammos_jax.evaluation.checkpoint_loading import load_model
 from streammos_jax.evaluation.run import evaluate
-from streammos_jax.training import checkpoint as ckpt_lib
-from streammos_jax.training.train_loop import train
 from streammos_jax.training.train_step import example_window
 
 
 @pytest.fixture(scope="module")
-def trained(tiny_root, tmp_path_factory):
-  """A tiny two-stage run: 2 steps of stage 1, then 2 of stage 2."""
-  workdir = str(tmp_path_factory.mktemp("ckpt"))
-  train(tiny_train_config(tiny_root, 2), workdir, stage=1, progress=False)
-  train(tiny_train_config(tiny_root, 2), workdir, stage=2, progress=False)
-  return workdir
+def trained(two_stage_workdir):
+  """A tiny two-stage run: 2 steps of stage 1, then 2 of stage 2 (conftest's session fixture)."""
+  return two_stage_workdir
 
 
 def test_evaluate_cli_writes_one_label_per_point(trained, tiny_root, tmp_path):

@@ -24,11 +24,10 @@ def _leaves(tree) -> dict:
 
 
 @pytest.fixture(scope="module")
-def straight(tiny_root, tmp_path_factory):
-  """Two stage-1 steps without interruption."""
-  workdir = str(tmp_path_factory.mktemp("straight"))
-  summary = train(tiny_train_config(tiny_root, 2), workdir, stage=1, progress=False)
-  return workdir, summary
+def straight(stage1_workdir):
+  """Two stage-1 steps without interruption (conftest's session fixture)."""
+  with open(os.path.join(stage1_workdir, "summary.json")) as f:
+    return stage1_workdir, json.load(f)
 
 
 def test_two_steps_finite_loss_and_files(straight):
@@ -64,11 +63,8 @@ def test_same_seed_same_parameters(straight, tiny_root, tmp_path):
     np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
-def test_stage2_trains_only_the_movable_head(straight, tiny_root, tmp_path):
-  import shutil
-  workdir = str(tmp_path / "two_stage")
-  shutil.copytree(straight[0], workdir)
-  train(tiny_train_config(tiny_root, 2), workdir, stage=2, progress=False)
+def test_stage2_trains_only_the_movable_head(two_stage_workdir, tiny_root):
+  workdir = two_stage_workdir
   lines = [json.loads(l) for l in open(os.path.join(workdir, "metrics_stage2.jsonl"))]
   assert any("val_movable_iou" in l for l in lines) and any("movable" in l for l in lines)
   s1, s2 = _leaves(_params(workdir, 1)), _leaves(_params(workdir, 2))
@@ -115,14 +111,18 @@ def test_two_devices_match_one_device(tiny_root):
   from streammos_jax.training import optim
   from streammos_jax.training.train_step import create_state, jit_train_step, make_train_step, put_batch
   assert jax.device_count() == 2, jax.devices()
-  c = tiny_train_config(tiny_root, 1)
+  c = tiny_train_config(tiny_root, 2)
   ds = SemanticKittiSequences(c.data.root, list(c.data.train_sequences), c)
-  batch = TrainLoader(ds, 2, seed=0, num_workers=1).make_batch(0)
-  sched = optim.lr_schedule(0.02, 10, 5, 0.01, 1, 0.1)
+  loader = TrainLoader(ds, c.train.batch_size, seed=c.seed, num_workers=1)
+  batch = loader.make_batch(0)
+  # The schedule train() builds for this config, so that the 2-device step is the one it compiled.
+  total = min(c.train.epochs * loader.steps_per_epoch, c.train.max_steps)
+  sched = optim.lr_schedule(c.train.lr, total, loader.steps_per_epoch, c.train.warmup_fraction,
+                            c.train.decay_every_epochs, c.train.decay_factor)
   out = []
   for devs in (jax.devices()[:1], jax.devices()):
     mesh = jax.sharding.Mesh(np.array(devs), ("data",))
-    state, tx = create_state(c, 1, sched, jax.random.PRNGKey(0))
+    state, tx = create_state(c, 1, sched, jax.random.PRNGKey(c.seed))
     new, metrics = jit_train_step(make_train_step(c, 1, tx, sched), mesh)(state, put_batch(batch, mesh))
     assert len(new.params["memory_embedding"].sharding.device_set) == len(devs)
     out.append((jax.device_get(new.params), float(metrics["loss"])))
