@@ -104,17 +104,9 @@ def apply_overrides(config, pairs: list[str]):
       parsed = ast.literal_eval(value)
     except (ValueError, SyntaxError):
       parsed = value
-    with config.unlocked() if hasattr(config, "unlocked") else _nullcontext():
+    with config.unlocked():
       node[parts[-1]] = parsed
   return config
-
-
-class _nullcontext:
-  def __enter__(self):
-    return self
-
-  def __exit__(self, *a):
-    return False
 
 
 def run_evaluate(args) -> int:

@@ -135,20 +135,18 @@ class TrainLoader:
     self.close()
 
 
-def eval_windows(dataset, sequences=None, prefetch: int = 2):
-  """Yields (seq, idx, window) in sequence order (eval mode), loaded by a background thread."""
-  seqs = list(sequences) if sequences is not None else dataset.sequences
-  q: queue.Queue = queue.Queue(maxsize=max(1, prefetch))
+def background(gen, depth: int = 2):
+  """Runs generator `gen` in a daemon thread, `depth` items ahead; errors reach the consumer."""
+  q: queue.Queue = queue.Queue(maxsize=max(1, depth))
   stop = threading.Event()
   done = object()
 
   def produce():
     try:
-      for seq in seqs:
-        for idx in dataset.sequence_frames(seq):
-          if stop.is_set():
-            return
-          q.put((seq, idx, dataset.window(seq, idx, "eval")))
+      for item in gen:
+        if stop.is_set():
+          return
+        q.put(item)
       q.put(done)
     except BaseException as e:  # forwarded to the consumer
       q.put(e)
@@ -170,3 +168,10 @@ def eval_windows(dataset, sequences=None, prefetch: int = 2):
         q.get_nowait()
       except queue.Empty:
         th.join(0.05)
+
+
+def eval_windows(dataset, sequences=None, prefetch: int = 2):
+  """Yields (seq, idx, window) in sequence order (eval mode), loaded by a background thread."""
+  seqs = list(sequences) if sequences is not None else dataset.sequences
+  return background(((seq, idx, dataset.window(seq, idx, "eval"))
+                     for seq in seqs for idx in dataset.sequence_frames(seq)), prefetch)

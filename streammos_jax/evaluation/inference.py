@@ -7,8 +7,6 @@ x/y flips run as a batch of four, each with its own memory, and their softmax ou
 from __future__ import annotations
 
 import dataclasses
-import queue
-import threading
 import time
 from typing import Iterator
 
@@ -17,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from streammos_jax.data.features import point_features
+from streammos_jax.data.loader import background
 from streammos_jax.model import streammos as model
 
 FLIPS = ((1.0, 1.0), (-1.0, 1.0), (1.0, -1.0), (-1.0, -1.0))
@@ -63,26 +62,6 @@ def _flip_window(window: dict, config, tta: bool) -> dict:
   return {"feats_BxFxPx7": np.stack(out), "valid_BxFxP": np.stack([valid] * 4)}
 
 
-def _prefetch(gen: Iterator, depth: int = 2) -> Iterator:
-  """Runs a generator in a background thread so loading overlaps device work."""
-  q: queue.Queue = queue.Queue(maxsize=depth)
-  done = object()
-
-  def work():
-    try:
-      for item in gen:
-        q.put(item)
-    except BaseException as e:  # re-raised in the consumer
-      q.put(e)
-    q.put(done)
-
-  threading.Thread(target=work, daemon=True).start()
-  while (item := q.get()) is not done:
-    if isinstance(item, BaseException):
-      raise item
-    yield item
-
-
 def stream_predictions(config, variables, dataset, sequences=None, max_frames: int = -1, tta: bool = False,
                        reset_every: int = -1, step_fn=None) -> Iterator[FrameResult]:
   """Yields one FrameResult per frame of `dataset`, sequence by sequence, in order."""
@@ -101,7 +80,7 @@ def stream_predictions(config, variables, dataset, sequences=None, max_frames: i
   pending = None
   prev_seq, since_reset = None, 0
   memory = None
-  for seq, idx, window, scan, pose, truth in _prefetch(load()):
+  for seq, idx, window, scan, pose, truth in background(load()):
     if seq != prev_seq or (reset_every > 0 and since_reset >= reset_every):
       memory = model.initial_memory(variables["params"], config, batch)
       since_reset = 0
