@@ -74,7 +74,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.train.nesterov = True
   c.train.weight_decay = 1e-3
   c.train.warmup_fraction = 0.01
-  c.train.decay_every_epochs = 10
+  c.train.decay_every_epochs = 10.0   # float: a variant may decay mid-epoch
   c.train.decay_factor = 0.1
   c.train.loss = "ohem"               # ohem | weighted_ce (both + 3 x Lovasz)
   c.train.lovasz_weight = 3.0
@@ -91,7 +91,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.stage2 = ml_collections.ConfigDict()
   c.stage2.epochs = 10
   c.stage2.batch_size = 8
-  c.stage2.decay_every_epochs = 2
+  c.stage2.decay_every_epochs = 2.0
 
   c.eval = ml_collections.ConfigDict()
   c.eval.split = "val"

@@ -1,6 +1,7 @@
 """Experiment runner (two tiny variants, resume by skipping) and the memory gradient probe."""
 from __future__ import annotations
 
+import glob
 import json
 import math
 import os
@@ -123,3 +124,16 @@ def test_gradient_probe_shape_and_finite(probes):
 def test_no_fusion_means_zero_memory_gradient(probes):
   assert all(v == 0.0 for v in probes["none"]["grad_norm_mean"].values())
   assert all(v > 0.0 for v in probes["deform"]["grad_norm_mean"].values())
+
+
+@pytest.mark.parametrize("path", sorted(glob.glob(os.path.join(os.path.dirname(__file__), "..", "configs", "[a-z]*.py"))))
+def test_every_config_file_takes_every_variant(path):
+  """Each configs/*.py loads, and every table's overrides apply to it (the tables of RESULTS.md
+  are run on configs/ablation.py and configs/ablation_memory.py)."""
+  from streammos_jax.config import load_config
+  base = load_config(path)
+  assert base.train.decay_every_epochs > 0 and base.stage2.decay_every_epochs > 0
+  for table in variants.TABLES.values():
+    for v in table:
+      c = runner.variant_config(base, v)
+      assert c.name == base.name

@@ -124,6 +124,28 @@ def test_scan_equals_steps(setup):
                          np.asarray(jax.tree_util.tree_leaves(bs0)[0]))
 
 
+def test_training_scan_is_unrolled_for_every_run_length(setup):
+  """Training lowers to straight-line code for T = 1 too (a length-1 lax.scan with unroll=True is
+  a rolled while loop, whose backward is ~10x slower on XLA:CPU), and T = 1 equals one step."""
+  v, windows = setup
+  params, bs0 = v["params"], v["batch_stats"]
+  mem0 = initial_memory(params, CFG, B)
+  rng = jax.random.PRNGKey(3)
+  w1 = {k: x[:, :1] for k, x in windows.items()}
+
+  def loops(fn) -> int:   # while loops in the lowered program (the RNG has some of its own)
+    return jax.jit(fn).lower(params).as_text().count("stablehlo.while")
+
+  step_loops = loops(lambda p: stream_step(CFG, p, bs0, mem0, _window(windows, 0), True,
+                                           jax.random.fold_in(rng, 0)))
+  assert loops(lambda p: stream_scan(CFG, p, bs0, mem0, w1, True, rng)) == step_loops
+  so, smem, sbs = _scan(params, bs0, mem0, w1, True, rng)
+  o, mem, bs = _train_step(params, bs0, mem0, _window(windows, 0), jax.random.fold_in(rng, 0))
+  _close({scan_key(k): np.asarray(x)[:, None] for k, x in o.items()}, so)
+  _close(mem, smem)
+  _close(bs, sbs)
+
+
 def test_compiles_once_and_eval_160k(setup):
   v, windows = setup
   mem = initial_memory(v["params"], CFG, B)

@@ -130,3 +130,18 @@ def test_two_devices_match_one_device(tiny_root):
   assert abs(l1 - l2) < 1e-4 * max(1.0, abs(l1)), (l1, l2)
   for a, b in zip(jax.tree_util.tree_leaves(p1), jax.tree_util.tree_leaves(p2)):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_lr_schedule_warmup_and_fractional_decay():
+  """SPEC 6 schedule: linear warm-up, then x0.1 at each boundary; a fractional K (configs/ablation.py
+  decays after 0.7 of its one epoch) puts the boundary at the nearest whole step."""
+  from streammos_jax.training import optim
+  sched = optim.lr_schedule(0.02, total_steps=200, steps_per_epoch=98, warmup_fraction=0.02,
+                            decay_every_epochs=0.7, decay_factor=0.1)
+  lr = np.array([float(sched(s)) for s in range(200)])
+  np.testing.assert_allclose(lr[:4], 0.02 * np.array([1, 2, 3, 4]) / 4, rtol=1e-6)   # 4 warm-up steps
+  np.testing.assert_allclose(lr[4:69], 0.02, rtol=1e-6)
+  np.testing.assert_allclose(lr[69:138], 0.002, rtol=1e-6)    # round(0.7 * 98) = 69
+  np.testing.assert_allclose(lr[138:], 0.0002, rtol=1e-5)
+  whole = optim.lr_schedule(0.02, 200, 98, 0.0, 2, 0.1)        # an int K as in configs/small.py
+  assert float(whole(195)) == pytest.approx(0.02) and float(whole(196)) == pytest.approx(0.002)

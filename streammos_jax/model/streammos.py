@@ -223,8 +223,14 @@ def stream_scan(config, params, batch_stats, memory: Array, windows, train: bool
     unroll = config.model.get("scan_unroll", None)
   if unroll is None:
     unroll = True if train else 1
-  (mem, bs), outs = jax.lax.scan(body, (memory, batch_stats), (feats, valid, t_idx),
-                                 unroll=unroll)
+  if feats.shape[0] == 1:
+    # T = 1: no loop at all. lax.scan(unroll=True) of length 1 lowers to a rolled while loop
+    # (unroll becomes 1), whose backward on XLA:CPU is the slow path above.
+    (mem, bs), out = body((memory, batch_stats), (feats[0], valid[0], t_idx[0]))
+    outs = jax.tree_util.tree_map(lambda x: x[None], out)
+  else:
+    (mem, bs), outs = jax.lax.scan(body, (memory, batch_stats), (feats, valid, t_idx),
+                                   unroll=unroll)
   return {scan_key(k): jnp.moveaxis(x, 0, 1) for k, x in outs.items()}, mem, bs
 
 

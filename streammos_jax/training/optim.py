@@ -11,10 +11,11 @@ STAGE2_TRAINABLE = "movable_head"  # the parameter subtree that stage 2 trains
 
 
 def lr_schedule(base_lr: float, total_steps: int, steps_per_epoch: int, warmup_fraction: float,
-                decay_every_epochs: int, decay_factor: float) -> Callable[[jax.Array], jax.Array]:
-  """Linear warm-up over the first `warmup_fraction` of steps, then x`decay_factor` every K epochs."""
+                decay_every_epochs: float, decay_factor: float) -> Callable[[jax.Array], jax.Array]:
+  """Linear warm-up over the first `warmup_fraction` of steps, then x`decay_factor` every K epochs
+  (K may be fractional: the boundary is the nearest whole step)."""
   warmup = max(1, int(round(warmup_fraction * total_steps)))
-  decay_steps = max(1, decay_every_epochs * steps_per_epoch)
+  decay_steps = max(1, int(round(decay_every_epochs * steps_per_epoch)))
 
   def schedule(step):
     step = jnp.asarray(step, jnp.float32)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import os
+import resource
 import time
 
 import jax
@@ -147,4 +148,6 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
   return {"stage": stage, "steps": step, "val_metric": "val_movable_iou" if stage == 2 else "val_moving_iou",
           "val_iou": last_iou, "best_val_iou": best_iou,
           "wall_s": time.time() - t0, "data_wait_s": loader.wait_seconds,
+          # the process's peak RSS so far (Linux KiB): an upper bound on this stage's own peak
+          "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
           "final_metrics": {k: float(v) for k, v in jax.device_get(metrics).items()} if metrics else {}}
