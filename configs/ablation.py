@@ -5,7 +5,7 @@
 
 About 20 trainings make the tables; at configs/small.py's 3 epochs of batch 4 (~16 min each on
 the 2-core development CPU) they take over 5 hours. This budget keeps every other setting of
-small.py and trains stage 1 for 1.5 epochs at batch 2 (294 steps, about 8 min here), lr x0.1
+small.py and trains stage 1 for 1.5 epochs at batch 2 (294 steps, 6-10 min here), lr x0.1
 after 1.2 epochs (step 235), validating only at the end; stage 2 for 1 epoch. Shorter budgets
 were tried and rejected: 1 epoch at batch 4 left the full StreamMOS-V at 27.7 raw val IoU (its
 loss had not started to fall; BEV-only models were at 79), 1 epoch at batch 2 at 72.6.

@@ -6,7 +6,7 @@
 The network with the short-term memory that trains fastest here: configs/small.py's BEV-only
 encoder (no RV, no ACB) with deformable temporal fusion, 1 epoch of batch 4 (98 steps, whatever
 T is; lr x0.1 after 70 % of it). A step at T = 8 costs about 8 / 3 of one at T = 3, so the table
-(5 trainings) takes about 35 min on the 2-core development CPU. Measured rows: docs/RESULTS.md.
+(5 trainings) took 31 min on the 2-core development CPU. Measured rows: docs/RESULTS.md.
 """
 from configs import small
 

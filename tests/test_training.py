@@ -10,7 +10,7 @@ import pytest
 
 from helpers import run_cli, tiny_train_config
 from streammos_jax.training import checkpoint as ckpt_lib
-from streammos_jax.training.train_loop import TrainingError, train
+from streammos_jax.training.train_loop import TrainingError, _plan, train
 
 
 def _params(workdir: str, stage: int) -> dict:
@@ -116,7 +116,7 @@ def test_two_devices_match_one_device(tiny_root):
   loader = TrainLoader(ds, c.train.batch_size, seed=c.seed, num_workers=1)
   batch = loader.make_batch(0)
   # The schedule train() builds for this config, so that the 2-device step is the one it compiled.
-  total = min(c.train.epochs * loader.steps_per_epoch, c.train.max_steps)
+  total = _plan(c, loader.steps_per_epoch)
   sched = optim.lr_schedule(c.train.lr, total, loader.steps_per_epoch, c.train.warmup_fraction,
                             c.train.decay_every_epochs, c.train.decay_factor)
   out = []
@@ -133,7 +133,7 @@ def test_two_devices_match_one_device(tiny_root):
 
 
 def test_lr_schedule_warmup_and_fractional_decay():
-  """SPEC 6 schedule: linear warm-up, then x0.1 at each boundary; a fractional K (configs/ablation.py
+  """SPEC 6 schedule: linear warm-up, then x0.1 at each boundary; a fractional K (configs/ablation_memory.py
   decays after 0.7 of its one epoch) puts the boundary at the nearest whole step."""
   from streammos_jax.training import optim
   sched = optim.lr_schedule(0.02, total_steps=200, steps_per_epoch=98, warmup_fraction=0.02,
