@@ -65,6 +65,10 @@ def get_config() -> ml_collections.ConfigDict:
   c.model.head2 = False               # movable head; stage 2 turns it on
   c.model.freeze_stage1 = False       # stage 2: all but the movable head in inference mode
   c.model.scan_unroll = None          # None: unrolled in training (fast convolution gradients on XLA:CPU)
+  # Deviation switches (README "Deviations from the authors' code"); the defaults are the authors'.
+  c.model.acb_final_relu = True       # ACB ends with ReLU(out + x) [code]; False: out + x (paper eq. 2)
+  c.model.grid_align_corners = True   # B2P / R2P: grid_sample(align_corners=True) at coord * scale [code]
+  c.model.cell_rounding = "trunc"     # P2B / P2R cell index int(coord) [code]; "floor" drops (-1, 0)
 
   c.train = ml_collections.ConfigDict()
   c.train.batch_size = 6

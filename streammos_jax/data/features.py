@@ -37,3 +37,26 @@ def point_features(xyz_Px3: np.ndarray, remission_P: np.ndarray, grid) -> np.nda
   coord_Px2 = (xyz[:, :2] - lo) / cell
   out_Px7[:, 5:7] = coord_Px2 - np.floor(coord_Px2)
   return out_Px7
+
+
+def point_coords(xyz_Px3: np.ndarray, grid, sensor) -> np.ndarray:
+  """[P, 4] float32: continuous full-resolution BEV (row, col) and range-view (row, col).
+
+  The authors' float32 formulas (their `Quantize` / `SphereQuantize`): BEV row = (x - x_min) /
+  cell_x, col = (y - y_min) / cell_y on the `grid.bev_size` grid; range-view row =
+  (fov_up - asin(z / d)) / (fov / rv_height), col = (pi - atan2(x, y)) / (2 pi / rv_width),
+  d = |xyz| + 1e-12. The network takes these as `coords_BxFxPx4` (streammos_jax/model).
+  """
+  xyz = np.asarray(xyz_Px3, np.float32)
+  out_Px4 = np.empty((xyz.shape[0], 4), np.float32)
+  cell = bev_cell_size(grid).astype(np.float32)
+  lo = np.asarray(grid.crop_min[:2], np.float32)
+  out_Px4[:, :2] = (xyz[:, :2] - lo) / cell
+  fov_up = np.float32(np.deg2rad(sensor.fov_up_deg))
+  d_theta = np.float32(np.deg2rad(sensor.fov_up_deg - sensor.fov_down_deg) / sensor.rv_height)
+  d_phi = np.float32(2.0 * np.pi / sensor.rv_width)
+  with np.errstate(invalid="ignore", divide="ignore"):
+    d = np.sqrt(np.sum(xyz * xyz, axis=1)) + np.float32(1e-12)
+    out_Px4[:, 2] = (fov_up - np.arcsin(xyz[:, 2] / d)) / d_theta
+    out_Px4[:, 3] = (np.float32(np.pi) - np.arctan2(xyz[:, 0], xyz[:, 1])) / d_phi
+  return out_Px4

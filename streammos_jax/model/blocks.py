@@ -84,9 +84,11 @@ class ACB(nn.Module):
   """Asymmetric convolution block (paper eq. 2).
 
   f' = f + BN(conv3x3(concat(conv_h(f), conv_v(f)))), conv_h / conv_v = conv + BN + ReLU with
-  kernels k x k' and k' x k.
+  kernels k x k' and k' x k. With `final_relu` (the authors' code, `model.acb_final_relu`)
+  f' = ReLU(f + ...); without it the block is the paper's equation (ours).
   """
   kernel: Tuple[int, int] = (7, 3)
+  final_relu: bool = False
 
   @nn.compact
   def __call__(self, x: jax.Array, train: bool) -> jax.Array:
@@ -94,7 +96,8 @@ class ACB(nn.Module):
     k, kp = self.kernel
     h = ConvBNReLU(c, (k, kp), name="conv_h")(x, train)
     v = ConvBNReLU(c, (kp, k), name="conv_v")(x, train)
-    return x + batch_norm(train)(conv(c)(jnp.concatenate([h, v], axis=-1)))
+    out = x + batch_norm(train)(conv(c)(jnp.concatenate([h, v], axis=-1)))
+    return nn.relu(out) if self.final_relu else out
 
 
 class ConvStage(nn.Module):
@@ -103,12 +106,13 @@ class ConvStage(nn.Module):
   stride: int
   num_blocks: int
   acb_kernel: Optional[Tuple[int, int]] = None
+  acb_final_relu: bool = False
 
   @nn.compact
   def __call__(self, x: jax.Array, train: bool) -> jax.Array:
     x = DownSample(self.features, self.stride)(x, train)
     if self.acb_kernel is not None:
-      x = ACB(tuple(self.acb_kernel))(x, train)
+      x = ACB(tuple(self.acb_kernel), self.acb_final_relu)(x, train)
     for _ in range(self.num_blocks):
       x = BasicBlock()(x, train)
     return BasicBlock(attention=True)(x, train)
@@ -149,5 +153,6 @@ class PointHead(nn.Module):
       x = nn.Dense(h, use_bias=False)(x)
       x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5)(x, mask=m)
       x = nn.relu(x)
+    self.sow("intermediates", "fused_BxPxC", x)   # the authors' point_post output
     x = nn.Dropout(self.dropout, deterministic=not train)(x)
     return nn.Dense(self.num_classes)(x)

@@ -68,6 +68,11 @@ class DeformAttn(nn.Module):
     attn = jax.nn.softmax(logits.reshape(b, q, nl, nk), axis=-1)
     loc = ref_BxQx2[:, :, None, None, :] + off.reshape(b, q, nl, nk, 2)
     out = deform_sample(value, loc, attn).reshape(b, q, c)
+    # Inspection only (parity tests, memory research): recorded when 'intermediates' is mutable.
+    self.sow("intermediates", "value_BxHWxLxD", value.reshape(b, h * w, nl, c // nl))
+    self.sow("intermediates", "sampling_locations_BxQxLxKx2", loc)
+    self.sow("intermediates", "attention_weights_BxQxLxK", attn)
+    self.sow("intermediates", "core_out_BxQxC", out)
     return nn.Dense(c, kernel_init=xavier, name="output_proj")(out)
 
 

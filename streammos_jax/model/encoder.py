@@ -34,6 +34,9 @@ class MVELayer(nn.Module):
   acb_kernel: Optional[Tuple[int, int]]
   views: str
   rv_hw: Tuple[int, int]
+  align_corners: bool = False   # B2P / R2P convention (projections.py)
+  rounding: str = "floor"       # P2B / P2R cell index (projections.py)
+  acb_final_relu: bool = False  # ACB output ReLU(out + x) (authors) or out + x (ours)
 
   @nn.compact
   def __call__(self, bev_in_BxHxWxC: jax.Array, bev_in_coords_BxPx2: jax.Array,
@@ -45,19 +48,23 @@ class MVELayer(nn.Module):
     b, h, w, _ = bev_in_BxHxWxC.shape
     ho, wo = (h + 1) // 2, (w + 1) // 2
     rh, rw = self.rv_hw
+    gather = lambda g, c: gather_from_grid(g, c, self.align_corners)
+    scatter = lambda f, c, h_, w_: scatter_to_grid(f, c, valid_BxP, h_, w_, self.rounding)
     bev = None
     if self.views != "rv":
-      bev = ConvStage(self.width, 2, self.bev_blocks, self.acb_kernel, name="bev")(
-          bev_in_BxHxWxC, train)
+      bev = ConvStage(self.width, 2, self.bev_blocks, self.acb_kernel, self.acb_final_relu,
+                      name="bev")(bev_in_BxHxWxC, train)
       if self.views == "bev":
-        return bev, gather_from_grid(bev, bev_out_coords_BxPx2)
+        return bev, gather(bev, bev_out_coords_BxPx2)
     if self.views == "series":
-      pts = gather_from_grid(bev, bev_out_coords_BxPx2)
+      pts = gather(bev, bev_out_coords_BxPx2)
     else:
-      pts = gather_from_grid(bev_in_BxHxWxC, bev_in_coords_BxPx2)
-    rv = scatter_to_grid(pts, rv_coords_BxPx2, valid_BxP, rh, rw)
+      pts = gather(bev_in_BxHxWxC, bev_in_coords_BxPx2)
+    self.sow("intermediates", "bev_points_BxPxC", pts)
+    rv = scatter(pts, rv_coords_BxPx2, rh, rw)
     rv = ConvStage(self.width, 1, self.rv_blocks, None, name="rv")(rv, train)
-    rv_pts = gather_from_grid(rv, rv_coords_BxPx2)
-    back = scatter_to_grid(rv_pts, bev_out_coords_BxPx2, valid_BxP, ho, wo)
+    rv_pts = gather(rv, rv_coords_BxPx2)
+    self.sow("intermediates", "rv_points_BxPxC", rv_pts)
+    back = scatter(rv_pts, bev_out_coords_BxPx2, ho, wo)
     out = back if bev is None else jnp.concatenate([bev, back], axis=-1)
     return out, rv_pts

@@ -1,13 +1,16 @@
 """Point <-> grid projections (SPEC 3), written once and used by every view.
 
 Continuous grid coordinates. A grid of H x W cells is addressed by continuous (row, col)
-coordinates in cell units: cell (i, j) covers [i, i+1) x [j, j+1) and its *centre* is at
-(i + 0.5, j + 0.5). The discrete cell of a point is floor(coord) (used by the scatters, P2B /
-P2R); bilinear interpolation (B2P / R2P) treats each cell's value as sitting at its centre and
-interpolates between the four centres around the point (PyTorch `grid_sample` with
-`align_corners=False`). Neighbours outside the grid contribute zero (`padding_mode='zeros'`),
-so a point within half a cell of the border gets a partly zero-weighted sample, and a point
-further than one cell outside gets 0.
+coordinates in cell units: cell (i, j) covers [i, i+1) x [j, j+1). Two switches (config
+`model.cell_rounding`, `model.grid_align_corners`; README "Deviations") choose between the
+authors' conventions and ours:
+- the discrete cell of a point (P2B / P2R scatters): 'trunc' (authors: int(coord), truncation
+  toward zero, so coordinates in (-1, 0) land in cell 0) or 'floor' (ours: they are dropped);
+- bilinear interpolation (B2P / R2P): align_corners=True (authors: `grid_sample(align_corners=
+  True)` at coord, so pixel i's value sits at coordinate i) or False (ours: at the cell centre
+  i + 0.5, `grid_sample(align_corners=False)`).
+Neighbours outside the grid contribute zero (`padding_mode='zeros'`). Deformable attention
+always samples with centres at i + 0.5 (Deformable DETR's convention, the same in both).
 
 Coordinates scale with resolution: the coordinate on a grid downsampled by s is coord / s,
 because both the cell edges and the centres scale (cell i at /s covers cells [s*i, s*(i+1)) of
@@ -50,9 +53,21 @@ def rv_coords(xyz_Px3: jax.Array, sensor, h: int, w: int) -> jax.Array:
   return jnp.stack([row, col], axis=-1)
 
 
-def cell_index(coords_Px2: jax.Array, valid_P: jax.Array, h: int, w: int) -> jax.Array:
-  """Flat cell index row * w + col of floor(coords); -1 where invalid or outside the grid."""
-  ij = jnp.floor(coords_Px2).astype(jnp.int32)
+ROUNDINGS = ("trunc", "floor")
+
+
+def cell_index(coords_Px2: jax.Array, valid_P: jax.Array, h: int, w: int,
+               rounding: str = "floor") -> jax.Array:
+  """Flat cell index row * w + col of the point's cell; -1 where invalid or outside the grid.
+
+  rounding 'floor' (ours) or 'trunc' (authors: truncation toward zero, as int64(coord)).
+  """
+  if rounding == "floor":
+    ij = jnp.floor(coords_Px2).astype(jnp.int32)
+  elif rounding == "trunc":
+    ij = jnp.trunc(coords_Px2).astype(jnp.int32)
+  else:
+    raise ValueError(f"model.cell_rounding={rounding!r}; expected one of {ROUNDINGS}")
   inside = (ij[..., 0] >= 0) & (ij[..., 0] < h) & (ij[..., 1] >= 0) & (ij[..., 1] < w)
   ok = inside & valid_P
   return jnp.where(ok, ij[..., 0] * w + ij[..., 1], -1)
@@ -71,14 +86,14 @@ def scatter_max(feats_PxC: jax.Array, cell_P: jax.Array, valid_P: jax.Array,
   return jnp.where(jnp.isneginf(out), jnp.zeros((), out.dtype), out)
 
 
-def bilinear_corners(coords_Px2: jax.Array, h: int, w: int
+def bilinear_corners(coords_Px2: jax.Array, h: int, w: int, align_corners: bool = False
                      ) -> Tuple[jax.Array, jax.Array]:
   """The four bilinear taps of continuous coords on an h x w grid.
 
   Returns (flat_idx [..., 4] int32 clamped into range, weight [..., 4]) where the weight of a tap
-  outside the grid is 0 (zero padding). Cell centres at i + 0.5 (module docstring).
+  outside the grid is 0 (zero padding). Pixel i sits at i + 0.5, or at i with align_corners.
   """
-  u = coords_Px2 - 0.5
+  u = coords_Px2 if align_corners else coords_Px2 - 0.5
   i0f = jnp.floor(u)
   fr = u - i0f
   i0 = i0f.astype(jnp.int32)
@@ -93,30 +108,32 @@ def bilinear_corners(coords_Px2: jax.Array, h: int, w: int
   return idx, wts
 
 
-def bilinear_gather(grid_HxWxC: jax.Array, coords_Px2: jax.Array) -> jax.Array:
+def bilinear_gather(grid_HxWxC: jax.Array, coords_Px2: jax.Array,
+                    align_corners: bool = False) -> jax.Array:
   """B2P / R2P: bilinear interpolation of a grid at continuous coords -> [P, C].
 
   Zero outside the grid (see module docstring). Callers zero invalid points themselves if needed
   (they are excluded from every scatter anyway).
   """
   h, w, c = grid_HxWxC.shape
-  idx_Px4, wts_Px4 = bilinear_corners(coords_Px2, h, w)
+  idx_Px4, wts_Px4 = bilinear_corners(coords_Px2, h, w, align_corners)
   flat_HWxC = grid_HxWxC.reshape(h * w, c)
   taps_Px4xC = jnp.take(flat_HWxC, idx_Px4, axis=0, mode="clip")
   return jnp.einsum("pkc,pk->pc", taps_Px4xC, wts_Px4.astype(grid_HxWxC.dtype))
 
 
 def scatter_to_grid(feats_BxPxC: jax.Array, coords_BxPx2: jax.Array, valid_BxP: jax.Array,
-                    h: int, w: int) -> jax.Array:
+                    h: int, w: int, rounding: str = "floor") -> jax.Array:
   """Batched P2B / P2R: -> [B, h, w, C] (one segment_max over the batch with cell offsets)."""
   b, p, c = feats_BxPxC.shape
-  cell_BxP = cell_index(coords_BxPx2, valid_BxP, h, w)
+  cell_BxP = cell_index(coords_BxPx2, valid_BxP, h, w, rounding)
   offs = (jnp.arange(b, dtype=jnp.int32) * (h * w))[:, None]
   flat_cell = jnp.where(cell_BxP >= 0, cell_BxP + offs, -1).reshape(b * p)
   out = scatter_max(feats_BxPxC.reshape(b * p, c), flat_cell, flat_cell >= 0, b * h * w)
   return out.reshape(b, h, w, c)
 
 
-def gather_from_grid(grid_BxHxWxC: jax.Array, coords_BxPx2: jax.Array) -> jax.Array:
+def gather_from_grid(grid_BxHxWxC: jax.Array, coords_BxPx2: jax.Array,
+                     align_corners: bool = False) -> jax.Array:
   """Batched B2P / R2P: -> [B, P, C]."""
-  return jax.vmap(bilinear_gather)(grid_BxHxWxC, coords_BxPx2)
+  return jax.vmap(lambda g, c: bilinear_gather(g, c, align_corners))(grid_BxHxWxC, coords_BxPx2)

@@ -52,7 +52,13 @@ class StreamMOS(nn.Module):
 
   @nn.compact
   def __call__(self, feats_BxFxPx7: Array, valid_BxFxP: Array, memory_BxHWxC: Optional[Array],
-               train: bool) -> Tuple[Dict[str, Array], Array]:
+               train: bool, coords_BxFxPx4: Optional[Array] = None
+               ) -> Tuple[Dict[str, Array], Array]:
+    """One window. `coords_BxFxPx4` (optional): the continuous full-resolution BEV (row, col)
+    and range-view (row, col) of every point, as the data layer computes them on the host
+    (`data.features.point_coords`, the authors' float32 formulas); without it they are computed
+    here from x, y, z (XLA's arcsin / arctan2 differ from NumPy's by a few ulps, which can move
+    a point on a cell border into the next cell)."""
     m, s = self.model, int(self.grid.bev_size)
     b, nf, p, _ = feats_BxFxPx7.shape
     w1, w2, w3 = m.widths
@@ -63,28 +69,36 @@ class StreamMOS(nn.Module):
     if memory_BxHWxC is None:
       memory_BxHWxC = jnp.broadcast_to(emb[None], (b, sm * sm, w3))
 
+    conv_kw = conventions(m)
+    align, rounding = conv_kw["align_corners"], conv_kw["rounding"]
+
     # Point-wise encoder, shared by all frames, then one S x S map per frame.
     pe = PointEncoder(m.point_channels, name="point_encoder")(feats_BxFxPx7, valid_BxFxP, tr)
     c0 = pe.shape[-1]
     xyz_all = feats_BxFxPx7[..., :3]
-    bev_all = bev_coords(xyz_all, self.grid, s)                       # B,F,P,2 at S
+    rh, rw = int(self.sensor.rv_height), int(self.sensor.rv_width)
+    if coords_BxFxPx4 is None:
+      bev_all = bev_coords(xyz_all, self.grid, s)                     # B,F,P,2 at S
+      rv0 = rv_coords(xyz_all[:, 0], self.sensor, rh, rw)             # B,P,2 at rh x rw
+    else:
+      bev_all = coords_BxFxPx4[..., :2]
+      rv0 = coords_BxFxPx4[:, 0, :, 2:]
     maps = scatter_to_grid(pe.reshape(b * nf, p, c0), bev_all.reshape(b * nf, p, 2),
-                           valid_BxFxP.reshape(b * nf, p), s, s)
+                           valid_BxFxP.reshape(b * nf, p), s, s, rounding)
     bev_BxSxSxFC = jnp.transpose(maps.reshape(b, nf, s, s, c0), (0, 2, 3, 1, 4)).reshape(
         b, s, s, nf * c0)
 
-    # Current frame's points carry features between views.
+    # Current frame's points carry features between views. Coordinates at lower resolutions are
+    # the full-resolution ones times 1/2 and 1/4 (exact in floating point), as the authors do.
     valid = valid_BxFxP[:, 0]
     bev0 = bev_all[:, 0]
-    rh, rw = int(self.sensor.rv_height), int(self.sensor.rv_width)
-    rv1 = rv_coords(xyz_all[:, 0], self.sensor, rh // 2, rw // 2)
-    rv2 = rv1 / 2.0
+    rv1, rv2 = rv0 * 0.5, rv0 * 0.25
     acb = tuple(tuple(k) for k in m.acb_kernels) if m.acb else (None, None)
 
-    x0, _ = MVELayer(w1, 1, 1, acb[0], m.views, (rh // 2, rw // 2), name="mve1")(
-        bev_BxSxSxFC, bev0, bev0 / 2, rv1, valid, tr)
-    x1, rv_pts = MVELayer(w2, 2, 2, acb[1], m.views, (rh // 4, rw // 4), name="mve2")(
-        x0, bev0 / 2, bev0 / 4, rv2, valid, tr)
+    x0, _ = MVELayer(w1, 1, 1, acb[0], m.views, (rh // 2, rw // 2), **conv_kw, name="mve1")(
+        bev_BxSxSxFC, bev0, bev0 * 0.5, rv1, valid, tr)
+    x1, rv_pts = MVELayer(w2, 2, 2, acb[1], m.views, (rh // 4, rw // 4), **conv_kw,
+                          name="mve2")(x0, bev0 * 0.5, bev0 * 0.25, rv2, valid, tr)
     f_t = ConvStage(w3, 2, 4, None, name="layer3")(x1, tr)
 
     h_t = TemporalFusion(m.fusion, _get(m, "fusion_layers", 2), m.heads, m.sample_points,
@@ -103,13 +117,16 @@ class StreamMOS(nn.Module):
                      nn.Dense(3, name="aux_mem")(h_up)], axis=1)
 
     # Point heads on [encoder feature, B2P(decoder), RV point feature of MVE 2].
-    pts = jnp.concatenate([pe[:, 0], gather_from_grid(d, bev0 / 2), rv_pts], axis=-1)
+    self.sow("intermediates", "decoder_out_BxHxWxC", d)
+    d_pts = gather_from_grid(d, bev0 * 0.5, align)
+    self.sow("intermediates", "decoder_points_BxPxC", d_pts)
+    pts = jnp.concatenate([pe[:, 0], d_pts, rv_pts], axis=-1)
     pts = pts * valid[..., None].astype(pts.dtype)
     out = {
         "motion_BxPx3": PointHead(tuple(m.head_hidden), 3, m.dropout, name="motion_head")(
             pts, valid, tr),
         "aux_Bx3xHxWx3": aux,
-        "aux_cell_BxP": cell_index(bev0 / 2, valid, hh, ww),
+        "aux_cell_BxP": cell_index(bev0 * 0.5, valid, hh, ww, rounding),
     }
     if m.head2:
       out["movable_BxPx3"] = PointHead(tuple(m.head_hidden), 3, m.dropout,
@@ -117,12 +134,25 @@ class StreamMOS(nn.Module):
     return out, new_memory
 
 
+def conventions(model_cfg) -> Dict[str, Any]:
+  """The network's convention switches (README "Deviations"); defaults are the authors'.
+
+  `model.grid_align_corners` (B2P / R2P sampling), `model.cell_rounding` ('trunc' | 'floor',
+  P2B / P2R cell index), `model.acb_final_relu` (ACB ends with ReLU(out + x)).
+  """
+  return {"align_corners": bool(_get(model_cfg, "grid_align_corners", True)),
+          "rounding": str(_get(model_cfg, "cell_rounding", "trunc")),
+          "acb_final_relu": bool(_get(model_cfg, "acb_final_relu", True))}
+
+
 def build_model(config) -> StreamMOS:
   return StreamMOS(config.model, config.grid, config.sensor)
 
 
-def _split_window(window) -> Tuple[Array, Array]:
-  return jnp.asarray(window["feats_BxFxPx7"], jnp.float32), jnp.asarray(window["valid_BxFxP"])
+def _split_window(window) -> Tuple[Array, Array, Optional[Array]]:
+  coords = window.get("coords_BxFxPx4")
+  return (jnp.asarray(window["feats_BxFxPx7"], jnp.float32), jnp.asarray(window["valid_BxFxP"]),
+          None if coords is None else jnp.asarray(coords, jnp.float32))
 
 
 def init_variables(config, rng: Array, window) -> Dict[str, Any]:
@@ -132,7 +162,7 @@ def init_variables(config, rng: Array, window) -> Dict[str, Any]:
   'unsafe_rbg' key made from `rng`'s bits: XLA:CPU compiles threefry-based initialisers of ~150
   parameters very slowly (~25 s for the tiny config against ~8 s). Deterministic given rng.
   """
-  feats, valid = _split_window(window)
+  feats, valid, _ = _split_window(window)
   model = build_model(config)
   if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
     rng = jax.random.key_data(rng)
@@ -180,16 +210,16 @@ def initial_memory(params, config, batch_size: int) -> Array:
 def stream_step(config, params, batch_stats, memory: Array, window, train: bool,
                 rng: Optional[Array] = None):
   """One streamed window -> (outputs, new_memory, new_batch_stats). rng feeds dropout."""
-  feats, valid = _split_window(window)
+  feats, valid, coords = _split_window(window)
   model = build_model(config)
   variables = {"params": params, "batch_stats": batch_stats}
   if train:
     if rng is None:
       rng = jax.random.PRNGKey(0)
-    (out, mem), upd = model.apply(variables, feats, valid, memory, True,
+    (out, mem), upd = model.apply(variables, feats, valid, memory, True, coords,
                                   rngs={"dropout": rng}, mutable=["batch_stats"])
     return out, mem, upd["batch_stats"]
-  out, mem = model.apply(variables, feats, valid, memory, False)
+  out, mem = model.apply(variables, feats, valid, memory, False, coords)
   return out, mem, batch_stats
 
 
@@ -206,31 +236,32 @@ def stream_scan(config, params, batch_stats, memory: Array, windows, train: bool
   the small config, B=4, T=3: convolution gradients inside the while loop lose the fast path),
   and training runs are short (T = data.run_length); long eval streams stay rolled.
   """
-  feats = jnp.moveaxis(jnp.asarray(windows["feats_BxTxFxPx7"], jnp.float32), 1, 0)
-  valid = jnp.moveaxis(jnp.asarray(windows["valid_BxTxFxP"]), 1, 0)
+  xs = {"feats_BxFxPx7": jnp.asarray(windows["feats_BxTxFxPx7"], jnp.float32),
+        "valid_BxFxP": jnp.asarray(windows["valid_BxTxFxP"])}
+  if windows.get("coords_BxTxFxPx4") is not None:   # host-computed coordinates (optional)
+    xs["coords_BxFxPx4"] = jnp.asarray(windows["coords_BxTxFxPx4"], jnp.float32)
+  xs = {k: jnp.moveaxis(v, 1, 0) for k, v in xs.items()}
   if rng is None:
     rng = jax.random.PRNGKey(0)
-  t_idx = jnp.arange(feats.shape[0])
+  t_idx = jnp.arange(xs["feats_BxFxPx7"].shape[0])
 
-  def body(carry, xs):
+  def body(carry, x):
     mem, bs = carry
-    f, v, t = xs
-    out, mem, bs = stream_step(config, params, bs, mem, {"feats_BxFxPx7": f, "valid_BxFxP": v},
-                               train, jax.random.fold_in(rng, t))
+    window, t = x
+    out, mem, bs = stream_step(config, params, bs, mem, window, train, jax.random.fold_in(rng, t))
     return (mem, bs), out
 
   if unroll is None:
     unroll = config.model.get("scan_unroll", None)
   if unroll is None:
     unroll = True if train else 1
-  if feats.shape[0] == 1:
+  if t_idx.shape[0] == 1:
     # T = 1: no loop at all. lax.scan(unroll=True) of length 1 lowers to a rolled while loop
     # (unroll becomes 1), whose backward on XLA:CPU is the slow path above.
-    (mem, bs), out = body((memory, batch_stats), (feats[0], valid[0], t_idx[0]))
+    (mem, bs), out = body((memory, batch_stats), ({k: v[0] for k, v in xs.items()}, t_idx[0]))
     outs = jax.tree_util.tree_map(lambda x: x[None], out)
   else:
-    (mem, bs), outs = jax.lax.scan(body, (memory, batch_stats), (feats, valid, t_idx),
-                                   unroll=unroll)
+    (mem, bs), outs = jax.lax.scan(body, (memory, batch_stats), (xs, t_idx), unroll=unroll)
   return {scan_key(k): jnp.moveaxis(x, 0, 1) for k, x in outs.items()}, mem, bs
 
 
@@ -238,3 +269,18 @@ def scan_key(step_key: str) -> str:
   """Output name with the T axis after B: 'motion_BxPx3' -> 'motion_BxTxPx3'."""
   name, shape = step_key.rsplit("_", 1)
   return f"{name}_{shape.replace('B', 'BxT', 1)}"
+
+
+def stream_step_inspect(config, params, batch_stats, memory: Array, window):
+  """Inference step that also returns every recorded intermediate (for parity and probes).
+
+  -> (outputs, new_memory, intermediates): intermediates has each module's output under
+  '<path>/__call__' and the values the model `sow`s (B2P / R2P samples of each encoder layer,
+  deformable attention's value, sampling locations (pixels, (row, col)), attention weights and
+  core output, the decoder output and its samples, the point head's fused feature).
+  """
+  feats, valid, coords = _split_window(window)
+  (out, mem), state = build_model(config).apply(
+      {"params": params, "batch_stats": batch_stats}, feats, valid, memory, False, coords,
+      capture_intermediates=True, mutable=["intermediates"])
+  return out, mem, state["intermediates"]

@@ -1,0 +1,47 @@
+"""Converts an authors' StreamMOS checkpoint into a workdir that evaluate.py reads.
+
+    python -m streammos_jax.convert_torch --state-dict StreamMOS.pth --stage 1 --out ckpt_authors
+    python evaluate.py --checkpoint ckpt_authors --data-root /data/SemanticKITTI/dataset --sequences 08
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+  p.add_argument("--state-dict", required=True, help=".pth saved by the authors' training scripts, or a .npz of torch names")
+  p.add_argument("--stage", type=int, choices=(1, 2), required=True,
+                 help="1: StreamMOS (motion head); 2: StreamMOS_seg (adds the movable head 'refine.*')")
+  p.add_argument("--out", required=True, help="workdir to write (must not hold a checkpoint of that stage yet)")
+  p.add_argument("--config", default=None, help="config file (default: configs/streammos_v.py, the paper's)")
+  args = p.parse_args(argv)
+
+  from streammos_jax.config import REPO_ROOT, load_config
+  from streammos_jax.convert_torch import (ConversionError, PthError, convert, load_state_dict,
+                                           write_workdir)
+  config_path = args.config or os.path.join(REPO_ROOT, "configs", "streammos_v.py")
+  try:
+    config = load_config(config_path)
+    sd = load_state_dict(args.state_dict)
+    variables, report = convert(sd, config, args.stage)
+    if report.unknown:
+      print(f"{args.state_dict}: {len(report.unknown)} entries not in the authors' network, skipped: "
+            + ", ".join(report.unknown[:8]) + (" ..." if len(report.unknown) > 8 else ""), file=sys.stderr)
+    meta = {"source": os.path.abspath(args.state_dict), "stage": args.stage, "config": config_path,
+            "conversion": report.summary(), "skipped_unused": report.skipped_unused,
+            "skipped_unknown": report.unknown}
+    where = write_workdir(args.out, config, variables, args.stage, meta)
+  except (ConversionError, PthError, FileNotFoundError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  print(f"{args.state_dict}: {report.summary()}")
+  print(f"wrote {where}; evaluate with: python evaluate.py --checkpoint {args.out}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
