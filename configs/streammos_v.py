@@ -36,17 +36,22 @@ def get_config() -> ml_collections.ConfigDict:
   c.data.points_per_frame = 130_000 # training resample size V
   c.data.eval_points = 160_000      # evaluation pad size
   c.data.run_length = 3             # T windows per training sample (memory streamed through them)
+  c.data.window_order = "newest_first"  # training windows as the authors feed them; "oldest_first": ours
   c.data.num_workers = 4
   c.data.prefetch = 4
   c.data.augment = ml_collections.ConfigDict()
   c.data.augment.enabled = True
-  c.data.augment.jitter_std = 0.01
+  c.data.augment.order = "authors"    # crop, then jitter, shift, scale, flips, yaw [code]; "ours"
+  c.data.augment.jitter_std = 1e-4    # [code] noise_std; ours was 0.01
   c.data.augment.shift = (3.0, 3.0, 0.4)
   c.data.augment.scale = (0.95, 1.05)
   c.data.augment.flip_p = 0.5
   c.data.augment.yaw_deg = 180.0
   c.data.augment.copy_paste_max = 20  # 0 disables copy-paste
   c.data.augment.copy_paste_frame_dt = 0.1
+  c.data.augment.copy_paste_style = "authors"  # class-balanced draw, every object |v| ~ U(0, max) [code]; "ours"
+  c.data.augment.copy_paste_speeds = (15.0, 8.0, 3.0)  # max |v| (m/s): vehicle, two-wheeler, person [code]
+  c.data.augment.copy_paste_bank = "full"      # every instance of the training frames [code]; "sampled": ours
 
   c.model = ml_collections.ConfigDict()
   c.model.point_channels = 64
@@ -96,6 +101,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.stage2.epochs = 10
   c.stage2.batch_size = 8
   c.stage2.decay_every_epochs = 2.0
+  c.stage2.frozen_mode = "train"      # frozen network's BN in training mode [code]; "inference": ours
 
   c.eval = ml_collections.ConfigDict()
   c.eval.split = "val"

@@ -71,11 +71,26 @@ def test_stage2_trains_only_the_movable_head(two_stage_workdir, tiny_root):
   head = [k for k in s2 if "movable_head" in k]
   assert head, "stage 2 has no movable_head parameters"
   for k in s1:
-    if k.startswith("['params']") or k.startswith("['batch_stats']"):
+    if k.startswith("['params']"):
       np.testing.assert_array_equal(s1[k], s2[k], err_msg=f"frozen {k} changed in stage 2")
+  # stage2.frozen_mode='train' (the authors'): the frozen network's BN statistics keep updating.
+  moved = [k for k in s1 if k.startswith("['batch_stats']") and not np.array_equal(s1[k], s2[k])]
+  assert moved, "stage 2 in the authors' BN mode left every stage-1 BN statistic unchanged"
   changed = [k for k in head if k.startswith("['params']") and
              not np.array_equal(s2[k], _init_head(tiny_root)[k])]
   assert changed, "stage 2 did not change the movable head"
+
+
+def test_stage2_frozen_mode_switch():
+  from configs import tiny
+  from streammos_jax.training.train_step import stage_config
+  c = tiny.get_config()
+  assert stage_config(c, 2).model.freeze_stage1 is False        # authors: BN in training mode
+  c.stage2.frozen_mode = "inference"
+  assert stage_config(c, 2).model.freeze_stage1 is True         # ours: running statistics
+  c.stage2.frozen_mode = "bogus"
+  with pytest.raises(ValueError, match="stage2.frozen_mode"):
+    stage_config(c, 2)
 
 
 def _init_head(tiny_root):

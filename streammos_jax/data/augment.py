@@ -20,7 +20,9 @@ from streammos_jax.data import label_maps
 GROUND_IDS = (40, 44, 48, 49, 60, 72)
 VEHICLE_IDS = (10, 13, 16, 18, 20)
 TWO_WHEELER_IDS = (11, 15, 31, 32)
-MAX_SPEED = {"vehicle": 12.0, "two_wheeler": 7.0, "person": 2.5}
+MAX_SPEED = {"vehicle": 12.0, "two_wheeler": 7.0, "person": 2.5}   # ours
+AUTHORS_MAX_SPEED = (15.0, 8.0, 3.0)   # vehicle, two-wheeler, person: |v| ~ U(0, max) [code]
+KINDS = ("vehicle", "two_wheeler", "person")
 MOVING_MIN_SPEED = 1.0   # |v| >= 1 m/s: moving
 STATIC_MAX_SPEED = 0.3   # |v| < 0.3 m/s: static; in between: ignored (0)
 STATIC_TO_MOVING = {s: m for m, s in label_maps.MOVING_TO_STATIC.items()}
@@ -28,11 +30,21 @@ STATIC_TO_MOVING = {s: m for m, s in label_maps.MOVING_TO_STATIC.items()}
 
 # ----------------------------------------------------------------------------- geometric
 
+ORDERS = ("authors", "ours")
+
+
 @dataclasses.dataclass
 class GeomDraw:
-  """One geometric augmentation: xyz' = M[:3, :3] @ xyz + M[:3, 3], plus per-point jitter."""
+  """One geometric augmentation: xyz' = M[:3, :3] @ xyz + M[:3, 3], plus per-point jitter.
+
+  order 'authors' [code]: the window is cropped first, then each point gets jitter n and
+  xyz' = R F s (xyz + n + t) (shift, scale, flips, yaw in that order), so augmented points may
+  leave the crop (the network's projections drop them). 'ours': xyz' = s F R xyz + t, then the
+  crop, then jitter clipped into the crop.
+  """
   matrix_4x4: np.ndarray
   jitter_std: float
+  order: str = "ours"
 
 
 def identity_draw() -> GeomDraw:
@@ -40,7 +52,11 @@ def identity_draw() -> GeomDraw:
 
 
 def draw_geometric(rng: np.random.Generator, aug_cfg) -> GeomDraw:
-  """Draws yaw U(+-yaw_deg), flips (p = flip_p each), scale U(scale), shift U(+-shift)."""
+  """Draws yaw U(+-yaw_deg), flips (p = flip_p each), scale U(scale), shift U(+-shift);
+  composed in `aug_cfg.order` (default the authors')."""
+  order = aug_cfg.get("order", "authors")
+  if order not in ORDERS:
+    raise ValueError(f"data.augment.order={order!r}; expected one of {ORDERS}")
   yaw = np.deg2rad(rng.uniform(-aug_cfg.yaw_deg, aug_cfg.yaw_deg))
   c, s = np.cos(yaw), np.sin(yaw)
   rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
@@ -49,9 +65,13 @@ def draw_geometric(rng: np.random.Generator, aug_cfg) -> GeomDraw:
   scale = rng.uniform(aug_cfg.scale[0], aug_cfg.scale[1])
   shift = rng.uniform(-1.0, 1.0, 3) * np.asarray(aug_cfg.shift, np.float64)
   m = np.eye(4)
-  m[:3, :3] = scale * flip @ rot
-  m[:3, 3] = shift
-  return GeomDraw(m, float(aug_cfg.jitter_std))
+  if order == "authors":
+    m[:3, :3] = scale * rot @ flip
+    m[:3, 3] = m[:3, :3] @ shift
+  else:
+    m[:3, :3] = scale * flip @ rot
+    m[:3, 3] = shift
+  return GeomDraw(m, float(aug_cfg.jitter_std), order)
 
 
 def apply_geometric(xyz_Nx3: np.ndarray, draw: GeomDraw, rng: np.random.Generator | None
@@ -131,17 +151,19 @@ class ObjectBank:
   @classmethod
   def build(cls, dataset, max_objects: int = 512, max_frames: int = 64, min_points: int = 20,
             max_radius: float = 6.0) -> "ObjectBank":
+    """Objects from up to `max_frames` labelled frames, at most `max_objects` of them; either
+    limit <= 0 means all (the authors' full bank: every instance of the training sequences)."""
     labelled = [f for f in dataset.frames if dataset.has_labels(*f)]
     if not labelled:
       return cls([])
-    pick = np.unique(np.linspace(0, len(labelled) - 1, min(max_frames, len(labelled)))
-                     .round().astype(int))
+    n_frames = len(labelled) if max_frames <= 0 else min(max_frames, len(labelled))
+    pick = np.unique(np.linspace(0, len(labelled) - 1, n_frames).round().astype(int))
     objects = []
     for j in pick:
       seq, idx = labelled[j]
       objs = extract_objects(dataset.scan(seq, idx), dataset.raw_labels(seq, idx), min_points)
       objects.extend(o for o in objs if o.radius <= max_radius)
-    if len(objects) > max_objects:
+    if 0 < max_objects < len(objects):
       keep = np.linspace(0, len(objects) - 1, max_objects).round().astype(int)
       objects = [objects[k] for k in keep]
     return cls(objects)
@@ -158,7 +180,10 @@ class LazyBank:
   def get(self) -> ObjectBank:
     with self._lock:
       if self._bank is None:
-        self._bank = ObjectBank.build(self._dataset)
+        aug = self._dataset.data_cfg.augment
+        full = aug.get("copy_paste_bank", "full") == "full"   # 'full' [code] | 'sampled' (ours)
+        self._bank = ObjectBank.build(self._dataset, max_objects=-1 if full else 512,
+                                      max_frames=-1 if full else 64)
       return self._bank
 
 
@@ -183,14 +208,45 @@ def speed_label(speed: float) -> int:
   return 0
 
 
+@dataclasses.dataclass(frozen=True)
+class PasteStyle:
+  """How objects and speeds are drawn (config `data.augment`; README "Deviations").
+
+  authors [code]: a class uniformly among the kinds present, then an object of it; every object
+  gets |v| ~ U(0, max_speed[kind]) with max (15, 8, 3) m/s. Ours: an object uniformly from the
+  bank; a speed U(0, (12, 7, 2.5)) with probability 0.6, else 0 (parked objects too).
+  """
+  max_speed: tuple = AUTHORS_MAX_SPEED
+  moving_p: float = 1.0
+  class_balanced: bool = True
+
+  @classmethod
+  def from_config(cls, aug_cfg) -> "PasteStyle":
+    if aug_cfg.get("copy_paste_style", "authors") == "ours":
+      return cls(tuple(MAX_SPEED[k] for k in KINDS), 0.6, False)
+    return cls(tuple(aug_cfg.get("copy_paste_speeds", AUTHORS_MAX_SPEED)), 1.0, True)
+
+
+def _draw_object(bank: ObjectBank, style: PasteStyle, rng: np.random.Generator) -> BankObject:
+  if not style.class_balanced:
+    return bank.objects[rng.integers(len(bank))]
+  kinds = sorted({o.kind for o in bank.objects})
+  kind = kinds[rng.integers(len(kinds))]
+  members = [o for o in bank.objects if o.kind == kind]
+  return members[rng.integers(len(members))]
+
+
 def plan_copy_paste(bank: ObjectBank, ref_xyz_Nx3: np.ndarray, ref_sem_N: np.ndarray | None,
                     num_objects: int, grid, max_shift: float, rng: np.random.Generator,
-                    cell: float = 0.5, tries: int = 12) -> list[PastedObject]:
+                    cell: float = 0.5, tries: int = 12, style: PasteStyle | None = None
+                    ) -> list[PastedObject]:
   """Places up to num_objects bank objects at free ground positions of the reference frame.
 
   A position is free when no obstacle (non-ground) point lies within the object's radius along
   its path (start and the farthest past position, max_shift = max speed displacement).
+  `style` (default: the authors') chooses how objects and speeds are drawn.
   """
+  style = style or PasteStyle()
   if num_objects <= 0 or len(bank) == 0 or ref_xyz_Nx3.shape[0] == 0:
     return []
   xyz = ref_xyz_Nx3
@@ -222,10 +278,11 @@ def plan_copy_paste(bank: ObjectBank, ref_xyz_Nx3: np.ndarray, ref_sem_N: np.nda
 
   out = []
   for _ in range(num_objects):
-    obj = bank.objects[rng.integers(len(bank))]
+    obj = _draw_object(bank, style, rng)
     yaw = rng.uniform(-np.pi, np.pi)
     direction = obj.heading + yaw + (np.pi if rng.random() < 0.5 else 0.0)
-    speed = rng.uniform(0.0, MAX_SPEED[obj.kind]) if rng.random() < 0.6 else 0.0
+    vmax = style.max_speed[KINDS.index(obj.kind)]
+    speed = rng.uniform(0.0, vmax) if rng.random() < style.moving_p else 0.0
     vel = speed * np.array([np.cos(direction), np.sin(direction)])
     for _ in range(tries):
       g = xyz[cand[rng.integers(cand.size)]]

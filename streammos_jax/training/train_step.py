@@ -14,6 +14,9 @@ from streammos_jax.training import losses, optim
 from streammos_jax.training.state import TrainState
 
 BATCH_KEYS = ("feats_BxTxFxPx7", "valid_BxTxFxP", "mos_BxTxP", "movable_BxTxP")
+OPTIONAL_BATCH_KEYS = ("coords_BxTxFxPx4",)   # host-computed grid coordinates (data.features)
+WINDOW_ORDERS = ("newest_first", "oldest_first")
+STAGE2_MODES = ("train", "inference")
 
 
 def stage_config(config, stage: int):
@@ -21,7 +24,13 @@ def stage_config(config, stage: int):
   c = config.copy_and_resolve_references()
   if stage == 2:
     c.model.head2 = True
-    c.model.freeze_stage1 = True  # the frozen network runs in inference mode (running BN stats, no dropout)
+    # `stage2.frozen_mode`: 'train' (authors: the frozen stage-1 network runs in training mode,
+    # BN on batch statistics with its running statistics updated, dropout on; only its gradients
+    # are stopped) or 'inference' (ours: running BN statistics, no dropout, nothing changes).
+    mode = c.stage2.get("frozen_mode", "train")
+    if mode not in STAGE2_MODES:
+      raise ValueError(f"stage2.frozen_mode={mode!r}; expected one of {STAGE2_MODES}")
+    c.model.freeze_stage1 = mode == "inference"
     c.train.epochs = c.stage2.epochs
     c.train.batch_size = c.stage2.batch_size
     c.train.decay_every_epochs = c.stage2.decay_every_epochs
@@ -62,12 +71,18 @@ def make_train_step(config, stage: int, tx: optax.GradientTransformation, schedu
   gradients through the memory across them (backpropagation through time)."""
   run_length = config.data.run_length
   loss_window = losses.stage1_loss if stage == 1 else losses.stage2_loss
+  order = config.data.get("window_order", "newest_first")
+  if order not in WINDOW_ORDERS:
+    raise ValueError(f"data.window_order={order!r}; expected one of {WINDOW_ORDERS}")
 
   def loss_fn(params, batch_stats, batch, rng, mask):
     params = _frozen_merge(params, mask)
+    if order == "newest_first":   # authors: the memory flows from the newest window backwards
+      batch = {k: v[:, ::-1] for k, v in batch.items()}
     b = batch["feats_BxTxFxPx7"].shape[0]
     memory = model.initial_memory(params, config, b)
-    windows = {"feats_BxTxFxPx7": batch["feats_BxTxFxPx7"], "valid_BxTxFxP": batch["valid_BxTxFxP"]}
+    windows = {k: batch[k] for k in ("feats_BxTxFxPx7", "valid_BxTxFxP") + OPTIONAL_BATCH_KEYS
+               if k in batch}
     outputs, _, new_bs = model.stream_scan(config, params, batch_stats, memory, windows,
                                            train=True, rng=rng)
     total, parts = 0.0, {}
@@ -113,4 +128,5 @@ def batch_sharding(mesh: jax.sharding.Mesh) -> jax.sharding.NamedSharding:
 def put_batch(batch: dict, mesh: jax.sharding.Mesh) -> dict:
   """Moves a host batch onto the mesh (global arrays, split along the batch axis)."""
   sharding = batch_sharding(mesh)
-  return {k: jax.device_put(batch[k], sharding) for k in BATCH_KEYS}
+  return {k: jax.device_put(batch[k], sharding) for k in BATCH_KEYS + OPTIONAL_BATCH_KEYS
+          if k in batch}
