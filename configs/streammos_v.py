@@ -36,6 +36,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.data.points_per_frame = 130_000 # training resample size V
   c.data.eval_points = 160_000      # evaluation pad size
   c.data.run_length = 3             # T windows per training sample (memory streamed through them)
+  c.data.train_frame_list = "authors"   # stage 1 on SemanticKITTI: the authors' frame list [code]; "all"
   c.data.window_order = "newest_first"  # training windows as the authors feed them; "oldest_first": ours
   c.data.num_workers = 4
   c.data.prefetch = 4

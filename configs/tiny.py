@@ -14,6 +14,7 @@ def get_config():
   c.data.points_per_frame = 2048
   c.data.eval_points = 4096
   c.data.run_length = 2
+  c.data.train_frame_list = "all"     # the test sequences are not KITTI frames
   c.data.num_workers = 1
   c.data.augment.copy_paste_max = 2
   c.model.point_channels = 8

@@ -153,3 +153,31 @@ def test_missing_poses_file(tmp_path, tiny_config):
   with pytest.raises(DataError) as e:
     SemanticKittiSequences(str(tmp_path), ["00"], tiny_config)
   _check(e, seq / "poses.txt")
+
+
+def test_authors_frame_list_filters_training_runs(tiny_root, tiny_config, tmp_path):
+  from streammos_jax.data import frame_list
+  from streammos_jax.data.dataset import SemanticKittiSequences
+  lst = tmp_path / "frames.txt"
+  lst.write_text("00 000003 12\n\n00 000005 0\n01 000004 7\n")
+  frames = frame_list.read_frame_list(str(lst))
+  assert frames == {"00": {3, 5}, "01": {4}}
+  ds = SemanticKittiSequences(tiny_root, ["00", "01"], tiny_config, run_frames=frames)
+  assert sorted(ds._runs) == [("00", 3), ("00", 5), ("01", 4)]
+  tiny_config.data.root = tiny_root
+  tiny_config.data.train_frame_list = str(lst)
+  assert frame_list.train_frames(tiny_config) == frames        # real layout: applied
+  (tmp_path / "bad.txt").write_text("00 x\n")
+  with pytest.raises(kitti_io.DataError, match="bad.txt:1"):
+    frame_list.read_frame_list(str(tmp_path / "bad.txt"))
+  with pytest.raises(kitti_io.DataError, match="not found"):
+    frame_list.read_frame_list(str(tmp_path / "missing.txt"))
+
+
+def test_authors_frame_list_file_is_read(tmp_path):
+  from streammos_jax.data import frame_list
+  path = frame_list.authors_list_path()
+  if not os.path.isfile(path):
+    pytest.skip(f"{path} absent (../shared)")
+  frames = frame_list.read_frame_list(path)
+  assert sum(len(v) for v in frames.values()) == 11_284 and "08" not in frames

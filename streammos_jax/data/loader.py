@@ -16,7 +16,8 @@ import time
 import numpy as np
 
 BATCH_KEYS = {"feats_TxFxPx7": "feats_BxTxFxPx7", "valid_TxFxP": "valid_BxTxFxP",
-              "mos_TxP": "mos_BxTxP", "movable_TxP": "movable_BxTxP"}
+              "mos_TxP": "mos_BxTxP", "movable_TxP": "movable_BxTxP",
+              "coords_TxFxPx4": "coords_BxTxFxPx4"}
 
 _WORKER_DATASET = None
 
@@ -32,7 +33,7 @@ def _worker_sample(i: int, seed_seq: tuple[int, ...]) -> dict:
 
 def stack_samples(samples: list[dict]) -> dict:
   """Stacks train_sample dicts into a batch with the DESIGN names (leading B axis)."""
-  return {BATCH_KEYS[k]: np.stack([s[k] for s in samples]) for k in BATCH_KEYS}
+  return {BATCH_KEYS[k]: np.stack([s[k] for s in samples]) for k in BATCH_KEYS if k in samples[0]}
 
 
 class TrainLoader:

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from streammos_jax.data import frame_list
 from streammos_jax.data.dataset import SemanticKittiSequences
 from streammos_jax.data.loader import TrainLoader
 from streammos_jax.training import checkpoint as ckpt_lib
@@ -77,7 +78,8 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
   """Trains one stage into `workdir`, resuming from its latest checkpoint when one exists."""
   config = stage_config(config, stage)
   ckpt_lib.write_config(workdir, config, stage)
-  train_ds = SemanticKittiSequences(config.data.root, list(config.data.train_sequences), config)
+  train_ds = SemanticKittiSequences(config.data.root, list(config.data.train_sequences), config,
+                                    run_frames=frame_list.train_frames(config) if stage == 1 else None)
   val_ds = SemanticKittiSequences(config.data.root, list(config.data.val_sequences), config)
   loader_probe = TrainLoader(train_ds, config.train.batch_size, seed=config.seed, start_step=0,
                              num_workers=config.data.num_workers, prefetch=config.data.prefetch)
