@@ -41,4 +41,5 @@ def get_config():
   c.stage2.batch_size = 4
   c.stage2.decay_every_epochs = 2
   c.eval.voxel_size = (64.0 / 128, 64.0 / 128, 0.2)
+  c.eval.tta = False                  # the one deviation switch off here: 4 flips cost 4x on this CPU
   return c

@@ -34,7 +34,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.data.test_sequences = tuple(f"{i:02d}" for i in range(11, 22))
   c.data.num_past_frames = 2        # N; the network sees N + 1 frames
   c.data.points_per_frame = 130_000 # training resample size V
-  c.data.eval_points = 160_000      # evaluation pad size
+  c.data.eval_points = 160_000      # smallest evaluation pad size (larger scans: buckets, dataset.py)
   c.data.run_length = 3             # T windows per training sample (memory streamed through them)
   c.data.train_frame_list = "authors"   # stage 1 on SemanticKITTI: the authors' frame list [code]; "all"
   c.data.window_order = "newest_first"  # training windows as the authors feed them; "oldest_first": ours
@@ -106,7 +106,10 @@ def get_config() -> ml_collections.ConfigDict:
 
   c.eval = ml_collections.ConfigDict()
   c.eval.split = "val"
-  c.eval.tta = False
+  c.eval.tta = True                   # 4 flips, softmax averaged, in val and test [code]
+  c.eval.reset_memory = "never"       # feature memory runs on across sequences [code]; "sequence": ours
+  c.eval.raw_label = "argmax3"        # argmax over all three classes [code]; "static_moving": ours
+  c.eval.ibv_counts = "raw"           # instance voting counts the raw current labels [code]; "voted": ours
   c.eval.memory_frames = 8            # M, long-term voting window
   c.eval.memory_stores = "raw"        # raw | refined
   c.eval.voxel_size = (100.0 / 512, 100.0 / 512, 0.2)

@@ -6,8 +6,7 @@ import pytest
 
 from conftest import CAR_SPEED, DT, N_STATIC
 from streammos_jax.data import augment, loader
-from streammos_jax.data.dataset import SemanticKittiSequences
-from streammos_jax.data.kitti_io import DataError
+from streammos_jax.data.dataset import SemanticKittiSequences, eval_pad_size
 
 
 @pytest.fixture()
@@ -66,11 +65,32 @@ def test_nonfinite_and_unlabelled(ds):
   assert w0["has_labels"] and (w0["mos_P"] == 2).sum() == 40
 
 
-def test_eval_points_too_small(tiny_root, tiny_config):
+def test_eval_pad_size_buckets():
+  assert eval_pad_size(10, 4096) == eval_pad_size(4096, 4096) == 4096   # eval_points: the first bucket
+  assert [eval_pad_size(n, 32_768) for n in (32_769, 49_152, 49_153, 98_305, 118_754)] == [
+      49_152, 49_152, 65_536, 131_072, 131_072]
+  assert eval_pad_size(170_000, 160_000) == 196_608
+  sizes = [eval_pad_size(n, 100) for n in range(1, 5000)]
+  assert all(s >= max(n, 100) and (n <= 100 or s < 1.5 * n + 1) for n, s in zip(range(1, 5000), sizes))
+  assert len(set(sizes)) == 13   # 100, 128, 192, 256, 384, ..., 4096, 6144
+
+
+def test_eval_window_larger_than_eval_points(tiny_root, tiny_config):
+  """A scan larger than data.eval_points is padded to the next bucket, never refused; every frame
+  of the window shares that size and the points are the same as with a large eval_points."""
   tiny_config.data.eval_points = 100
-  ds = SemanticKittiSequences(tiny_root, ["00"], tiny_config)
-  with pytest.raises(DataError, match="raise data.eval_points"):
-    ds.window("00", 0, "eval")
+  small = SemanticKittiSequences(tiny_root, ["00"], tiny_config).window("00", 2, "eval")
+  assert small["feats_FxPx7"].shape == (3, 384, 7) and small["index_P"].shape == (384,)  # 380 points
+  tiny_config.data.eval_points = 1024
+  big = SemanticKittiSequences(tiny_root, ["00"], tiny_config).window("00", 2, "eval")
+  n = big["valid_FxP"].sum(1)
+  np.testing.assert_array_equal(small["valid_FxP"].sum(1), n)
+  np.testing.assert_array_equal(small["feats_FxPx7"], big["feats_FxPx7"][:, :384])
+  np.testing.assert_array_equal(small["index_P"], big["index_P"][:384])
+  forced = SemanticKittiSequences(tiny_root, ["00"], tiny_config).window("00", 2, "eval", pad_to=2000)
+  assert forced["feats_FxPx7"].shape == (3, 2000, 7)
+  with pytest.raises(ValueError, match="pad_to=300"):
+    SemanticKittiSequences(tiny_root, ["00"], tiny_config).window("00", 2, "eval", pad_to=300)
 
 
 def test_train_window_resamples(ds, tiny_config):
@@ -91,7 +111,19 @@ def test_train_sample_shapes_and_shared_draw(ds, tiny_config, monkeypatch):
   assert len(calls) == 1
   lo, hi = np.array(tiny_config.grid.crop_min), np.array(tiny_config.grid.crop_max)
   xyz = s["feats_TxFxPx7"][..., :3]
-  assert (xyz >= lo).all() and (xyz < hi).all()  # crop applied after augmentation
+  # data.augment.order='authors' (the default): the crop comes first, so augmented points may
+  # leave it by at most the shift and scale; with 'ours' the crop is applied after augmentation.
+  reach = (np.abs(np.r_[lo, hi]).max() + np.linalg.norm(tiny_config.data.augment.shift)) * 1.06
+  assert np.isfinite(xyz).all() and (np.linalg.norm(xyz[..., :2], axis=-1) <= reach * np.sqrt(2)).all()
+
+
+def test_train_sample_crop_after_augmentation_in_our_order(tiny_root, tiny_config):
+  tiny_config.data.augment.order = "ours"
+  ds = SemanticKittiSequences(tiny_root, ["00", "01"], tiny_config)
+  s = ds.train_sample(3, np.random.default_rng(1))
+  lo, hi = np.array(tiny_config.grid.crop_min), np.array(tiny_config.grid.crop_max)
+  xyz = s["feats_TxFxPx7"][..., :3]
+  assert (xyz >= lo).all() and (xyz < hi).all()
 
 
 def test_geometric_draw_applied_to_all_frames_and_windows(tiny_root, tiny_config):
@@ -110,15 +142,20 @@ def test_geometric_draw_applied_to_all_frames_and_windows(tiny_root, tiny_config
                              np.linalg.norm(want, axis=-1), atol=1e-3)
 
 
-def test_geometric_draw_ranges(tiny_config):
+@pytest.mark.parametrize("order", ["authors", "ours"])
+def test_geometric_draw_ranges(tiny_config, order):
   cfg = tiny_config.data.augment
+  cfg.order = order
   for seed in range(20):
     d = augment.draw_geometric(np.random.default_rng(seed), cfg)
     r = d.matrix_4x4[:3, :3]
     scale = np.cbrt(abs(np.linalg.det(r)))
     assert cfg.scale[0] <= scale <= cfg.scale[1]
-    assert (np.abs(d.matrix_4x4[:3, 3]) <= np.array(cfg.shift)).all()
+    # authors: xyz' = R F s (xyz + t), so the shift is drawn before the linear part
+    shift = np.linalg.solve(r, d.matrix_4x4[:3, 3]) if order == "authors" else d.matrix_4x4[:3, 3]
+    assert (np.abs(shift) <= np.array(cfg.shift) + 1e-9).all()
     np.testing.assert_allclose(r.T @ r, scale ** 2 * np.eye(3), atol=1e-9)
+    assert d.order == order
 
 
 def test_object_bank_and_speed_labels(ds):

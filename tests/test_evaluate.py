@@ -94,19 +94,77 @@ def test_bad_inputs_give_one_line_errors(trained, tiny_root, tmp_path):
 
 @pytest.mark.skipif(sample_root() is None, reason="../shared/data/semantickitti-sample not found")
 def test_real_sample_one_label_per_input_point(tmp_path):
-  """Every frame of the real sample (about 124k points, padded path) gets one label per point."""
+  """Every frame of the real sample (about 124k points, more than data.eval_points = 4096: the
+  bucketed padding, no extra setting) gets one label per point; unlabelled frames are not scored."""
   from configs import tiny
   from streammos_jax.model import streammos as model
   config = tiny.get_config()
   config.grid.crop_min, config.grid.crop_max = (-50.0, -50.0, -4.0), (50.0, 50.0, 2.0)
-  config.data.eval_points = 160_000
   config.sensor.fov_up_deg, config.sensor.fov_down_deg = 3.0, -25.0
   variables = jax.jit(lambda r: model.init_variables(config, r, example_window(config)))(jax.random.PRNGKey(0))
   ds = SemanticKittiSequences(sample_root(), ["00"], config)
   out = str(tmp_path / "pred")
   result = evaluate(config, variables, ds, out_dir=out, progress=False)
-  assert result["frames"] == 10 and result["labelled"]
+  assert result["frames"] == 10 and result["labelled"] and result["pad_sizes"] == [131_072]
   for idx in range(10):
     n = kitti_io.read_scan(kitti_io.scan_path(os.path.join(sample_root(), "sequences", "00"), idx)).shape[0]
     pred = np.fromfile(os.path.join(out, "sequences", "00", "predictions", f"{idx:06d}.label"), np.uint32)
     assert pred.size == n
+
+
+def _shrunk_root(tiny_root: str, tmp_path) -> str:
+  """Sequence 00 with scans 3-5 cut to 200 of their 380 points (static and car points kept)."""
+  root = str(tmp_path / "shrunk")
+  seq = os.path.join(root, "sequences", "00")
+  shutil.copytree(os.path.join(tiny_root, "sequences", "00"), seq)
+  keep = np.r_[0:120, 300:380]
+  for idx in (3, 4, 5):
+    scan = kitti_io.read_scan(kitti_io.scan_path(seq, idx))
+    labels = kitti_io.read_labels(kitti_io.label_path(seq, idx), scan.shape[0])
+    kitti_io.write_scan(kitti_io.scan_path(seq, idx), scan[keep])
+    kitti_io.write_labels(kitti_io.label_path(seq, idx), labels[keep])
+  return root
+
+
+def test_scans_larger_than_eval_points_use_buckets(trained, tiny_root, tmp_path):
+  """Scans above data.eval_points are padded to buckets (here 384 and 256 for eval_points 100):
+  no error, one compilation per bucket, and the same per-point labels as one large pad size."""
+  from streammos_jax.evaluation.inference import make_eval_step, num_compilations
+  root = _shrunk_root(tiny_root, tmp_path)
+  config, variables, _, _ = load_model(trained)
+  runs = {}
+  for eval_points in (100, 1024):
+    config.data.eval_points = eval_points
+    ds = SemanticKittiSequences(root, ["00"], config)
+    step_fn, frames = make_eval_step(config), []
+    result = evaluate(config, variables, ds, progress=False, step_fn=step_fn,
+                      on_frame=lambda res, labels: frames.append((res, labels)))
+    runs[eval_points] = (result, frames, num_compilations(step_fn))
+  (res_b, frames_b, comp_b), (res_l, frames_l, comp_l) = runs[100], runs[1024]
+  assert res_b["pad_sizes"] == [256, 384] and res_l["pad_sizes"] == [1024]
+  assert [f.pad_points for f, _ in frames_b] == [384] * 5 + [256]   # frame 4 still holds scan 2
+  assert comp_b == 2 and comp_l == 1
+  for (fb, lb), (fl, ll) in zip(frames_b, frames_l):
+    np.testing.assert_allclose(fb.probs_Nx3, fl.probs_Nx3, atol=1e-5)
+    np.testing.assert_array_equal(fb.movable_N, fl.movable_N)
+    for v in ("raw", "V", "VI"):
+      np.testing.assert_array_equal(lb[v], ll[v])
+    assert fb.sem_N is not None and fb.sem_N.shape == fb.truth_N.shape
+  assert res_b["moving_iou"] == res_l["moving_iou"]
+
+
+def test_bev_legend_is_drawn_on_the_picture():
+  from streammos_jax.evaluation.render import COLOURS, bev_image
+  rng = np.random.default_rng(0)
+  xyz = rng.uniform(-30, 30, (3000, 3))
+  pred, truth = rng.integers(0, 3, 3000), rng.integers(0, 3, 3000)
+  args = (xyz, pred, truth, (-32, -32, -4), (32, 32, 2))
+  plain, keyed = bev_image(*args, legend=False), bev_image(*args, title="seq 00 scan 000001")
+  assert keyed.shape == plain.shape == (512, 512, 3)
+  differ = np.nonzero((plain != keyed).any(-1))
+  assert differ[0].max() < 200 and differ[1].max() < 300   # the key box sits in the top-left corner
+  box = keyed[:200, :300].reshape(-1, 3)
+  for kind in ("tp", "fp", "fn", "static", "unknown"):   # a swatch of every colour, black text
+    assert (box == COLOURS[kind]).all(-1).any(), kind
+  assert (box == 0).all(-1).any()
+  np.testing.assert_array_equal(keyed[300:], plain[300:])

@@ -71,3 +71,53 @@ def test_confusion_rejects_bad_input():
     metric.confusion(np.array([0, 3]), np.array([1, 1]))
   with pytest.raises(ValueError):
     metric.confusion(np.array([0, 1]), np.array([1]))
+
+
+def test_precision_recall():
+  pred = np.array([2, 2, 2, 1, 0, 1, 2])
+  truth = np.array([2, 2, 1, 2, 2, 1, 0])   # TP 2, FP 1, FN 2 (one predicted 0), truth-0 ignored
+  p, r = metric.precision_recall(metric.confusion(pred, truth))
+  assert p == pytest.approx(2 / 3) and r == pytest.approx(2 / 4)
+  p, r = metric.precision_recall(metric.confusion(np.ones(3, int), np.ones(3, int)))
+  assert math.isnan(p) and math.isnan(r)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_semantic_errors_match_confusion(seed):
+  rng = np.random.default_rng(seed)
+  acc, conf = metric.SemanticErrorAccumulator(), np.zeros((3, 3), np.int64)
+  brute_fp, brute_fn = {}, {}
+  ids = np.array([0, 1, 40, 48, 70, 10, 252, 254])
+  mos_of = {0: 0, 1: 0, 40: 1, 48: 1, 70: 1, 10: 1, 252: 2, 254: 2}
+  for _ in range(3):
+    sem = ids[rng.integers(0, ids.size, 400)]
+    truth = np.array([mos_of[s] for s in sem])
+    pred = rng.integers(0, 3, 400)
+    acc.add(pred, truth, sem)
+    conf += metric.confusion(pred, truth)
+    for p, t, s in zip(pred, truth, sem):   # brute force, point by point
+      if p == 2 and t == 1:
+        brute_fp[s] = brute_fp.get(s, 0) + 1
+      elif p != 2 and t == 2:
+        brute_fn[s] = brute_fn.get(s, 0) + 1
+  for s in ids:
+    assert acc.fp_by_id[s] == brute_fp.get(s, 0) and acc.fn_by_id[s] == brute_fn.get(s, 0)
+  tp = conf[2, 2]
+  assert acc.fp == conf[2].sum() - tp and acc.fn == conf[:, 2].sum() - tp
+  assert acc.tp_by_id.sum() == tp
+  rows = {r["id"]: r for r in acc.table()}
+  assert set(rows) <= set(ids.tolist()) and 0 not in {r["id"] for r in rows.values() if r["fp"]}
+  assert sum(r["fp_share"] for r in rows.values()) == pytest.approx(1.0)
+  assert all(rows[s]["fp"] == 0 for s in (252, 254) if s in rows)      # moving truth is never an FP
+  assert all(rows[s]["fn"] == 0 for s in (40, 48, 70, 10) if s in rows)  # static truth is never an FN
+  assert [r["fp"] for r in acc.table()] == sorted((r["fp"] for r in acc.table()), reverse=True)
+
+
+def test_semantic_errors_counts_by_hand():
+  acc = metric.SemanticErrorAccumulator()
+  #            road FP, road TN, veg FP, car FN, car TP, unlabeled predicted moving (ignored)
+  acc.add(pred_N=[2, 1, 2, 1, 2, 2], truth_N=[1, 1, 1, 2, 2, 0], sem_N=[40, 40, 70, 252, 252, 0])
+  assert acc.fp_by_id[40] == 1 and acc.fp_by_id[70] == 1 and acc.fn_by_id[252] == 1
+  assert acc.tp_by_id[252] == 1 and acc.ignored_moving == 1 and acc.fp == 2 and acc.fn == 1
+  with pytest.raises(ValueError, match="semantic ids"):
+    acc.add([2], [1], [1, 2])

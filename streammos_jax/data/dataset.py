@@ -4,6 +4,10 @@ A window for frame t holds frames [t, t-1, ..., t-N] (N = data.num_past_frames) 
 t with inv(P_t) @ P_{t-n}; at a sequence start, missing predecessors repeat the earliest frame.
 A training sample is a run of T = data.run_length consecutive windows, oldest first, sharing one
 augmentation draw. Frames without a .label file are allowed (labels 0, has_labels False).
+
+Eval windows are padded to a bucketed size (`eval_pad_size`): `data.eval_points` is the smallest
+bucket, larger scans (a real HDL-64E scan holds ~120k points in the crop) go to the next power of
+two times 1 or 1.5, so the jitted eval step compiles once per bucket and no scan is refused.
 """
 from __future__ import annotations
 
@@ -15,6 +19,19 @@ import threading
 import numpy as np
 
 from streammos_jax.data import augment, features, kitti_io, label_maps
+
+
+def eval_pad_size(num_points: int, min_points: int) -> int:
+  """Pad size of an eval window holding `num_points` points in a frame (its largest frame).
+
+  `min_points` (data.eval_points) when they fit, else the smallest 2^k or 1.5 * 2^k at least
+  `num_points`: few distinct shapes (one compilation each), at most 1.5x padding.
+  """
+  min_points, num_points = max(int(min_points), 1), int(num_points)
+  if num_points <= min_points:
+    return min_points
+  k = max(int(num_points - 1).bit_length() - 1, 0)   # 2^k < num_points <= 2^(k+1)
+  return 3 << (k - 1) if k >= 1 and (3 << (k - 1)) >= num_points else 1 << (k + 1)
 
 
 @dataclasses.dataclass
@@ -41,7 +58,10 @@ class _Frame:
 class SemanticKittiSequences:
   """Frames of `root/sequences/<seq>` for the given sequence names."""
 
-  def __init__(self, root: str, sequences, config, cache_frames: int = 16):
+  def __init__(self, root: str, sequences, config, cache_frames: int = 16,
+               run_frames: dict[str, set[int]] | None = None):
+    """`run_frames` ({seq: frame indices}, optional) keeps only training runs whose newest
+    frame is listed (the authors' stage-1 frame list, data/frame_list.py)."""
     self.root = root
     self.config = config
     self.grid = config.grid
@@ -59,7 +79,9 @@ class SemanticKittiSequences:
     for s in self.sequences:
       n = len(self._seqs[s].indices)
       first = min(self.run_length - 1, n - 1)
-      self._runs.extend((s, p) for p in range(first, n))
+      keep = None if run_frames is None else run_frames.get(s, set())
+      self._runs.extend((s, p) for p in range(first, n)
+                        if keep is None or self._seqs[s].indices[p] in keep)
     self._cache: collections.OrderedDict = collections.OrderedDict()
     self._cache_size = cache_frames
     self._lock = threading.Lock()
@@ -172,9 +194,13 @@ class SemanticKittiSequences:
     return pos
 
   def window(self, seq: str, idx: int, mode: str = "eval", rng: np.random.Generator | None = None,
-             aug: augment.GeomDraw | None = None) -> dict:
-    """One window for frame idx: see DESIGN (train: resampled, eval: padded with index_P)."""
-    out = self._build_run(seq, [self._position(seq, idx)], mode, rng, aug, [])
+             aug: augment.GeomDraw | None = None, pad_to: int | None = None) -> dict:
+    """One window for frame idx: see DESIGN (train: resampled, eval: padded with index_P).
+
+    Eval mode pads every frame of the window to one size, `eval_pad_size` of its largest frame;
+    `pad_to` forces a size at least that (windows that must stack, e.g. a run of them).
+    """
+    out = self._build_run(seq, [self._position(seq, idx)], mode, rng, aug, [], pad_to)
     return {k: v[0] for k, v in out.items()}
 
   def train_sample(self, i: int, rng: np.random.Generator) -> dict:
@@ -193,12 +219,14 @@ class SemanticKittiSequences:
           span = positions[-1] - max(positions[0] - self.num_past, 0)
           objects = augment.plan_copy_paste(
               self.object_bank, ref.xyz_Nx3, ref.sem_N, n_obj, self.grid,
-              span * aug_cfg.copy_paste_frame_dt, rng)
+              span * aug_cfg.copy_paste_frame_dt, rng, style=augment.PasteStyle.from_config(aug_cfg))
     out = self._build_run(seq, positions, "train", rng, geom, objects)
     return {"feats_TxFxPx7": out["feats_FxPx7"], "valid_TxFxP": out["valid_FxP"],
-            "mos_TxP": out["mos_P"], "movable_TxP": out["movable_P"]}
+            "mos_TxP": out["mos_P"], "movable_TxP": out["movable_P"],
+            "coords_TxFxPx4": out["coords_FxPx4"]}
 
-  def _build_run(self, seq: str, positions: list[int], mode: str, rng, geom, objects) -> dict:
+  def _build_run(self, seq: str, positions: list[int], mode: str, rng, geom, objects,
+                 pad_to: int | None = None) -> dict:
     """Windows for the frames at `positions` (oldest first), stacked on a leading axis."""
     if mode not in ("train", "eval"):
       raise ValueError(f"mode must be 'train' or 'eval', got {mode!r}")
@@ -219,10 +247,33 @@ class SemanticKittiSequences:
             self.data_cfg.augment.copy_paste_frame_dt, self.sensor, index_N=ind)
       frames[q] = (fr, xyz, rem, mos, mov, ind)
 
-    P = int(self.data_cfg.points_per_frame if mode == "train" else self.data_cfg.eval_points)
     F = self.num_past + 1
     W = len(positions)
+    # Every frame of every window moved into its window's frame and cropped (deterministic, so
+    # doing it before any random draw leaves the train-mode draws as they were).
+    placed = {}
+    for w, p in enumerate(positions):
+      inv_t = np.linalg.inv(s.poses_Sx4x4[s.indices[p]])
+      for n in range(F):
+        q = max(p - n, 0)
+        xyz = frames[q][1]
+        m = inv_t @ s.poses_Sx4x4[s.indices[q]]   # frame q -> window frame p
+        if geom is not None and geom.order == "ours":
+          m = geom.matrix_4x4 @ m                    # then the sample's augmentation, then the crop
+        xyz = xyz @ m[:3, :3].T.astype(np.float32) + m[:3, 3].astype(np.float32)
+        placed[w, n] = (xyz, np.nonzero(features.crop_mask(xyz, self.grid))[0])
+    if mode == "train":
+      P = int(self.data_cfg.points_per_frame)
+    else:
+      most = max(keep.size for _, keep in placed.values())
+      P = eval_pad_size(most, self.data_cfg.eval_points)
+      if pad_to is not None:
+        if int(pad_to) < most:
+          raise ValueError(f"{kitti_io.scan_path(s.path, s.indices[positions[-1]])}: pad_to={pad_to} "
+                           f"is smaller than the {most} points of the window's largest frame")
+        P = int(pad_to)
     feats = np.zeros((W, F, P, features.NUM_FEATURES), np.float32)
+    coords = np.zeros((W, F, P, 4), np.float32)     # host-computed grid coordinates (features.py)
     valid = np.zeros((W, F, P), bool)
     mos_out = np.zeros((W, P), np.int32)
     mov_out = np.zeros((W, P), np.int32)
@@ -231,34 +282,32 @@ class SemanticKittiSequences:
     crop_lo = np.asarray(self.grid.crop_min, np.float32)
     crop_hi = np.nextafter(np.asarray(self.grid.crop_max, np.float32), np.float32(-np.inf))
     for w, p in enumerate(positions):
-      inv_t = np.linalg.inv(s.poses_Sx4x4[s.indices[p]])
       for n in range(F):
         q = max(p - n, 0)
-        fr, xyz, rem, mos, mov, ind = frames[q]
-        m = inv_t @ s.poses_Sx4x4[s.indices[q]]   # frame q -> window frame p
-        if geom is not None:
-          m = geom.matrix_4x4 @ m                    # then the sample's augmentation
-        xyz = xyz @ m[:3, :3].T.astype(np.float32) + m[:3, 3].astype(np.float32)
-        keep = np.nonzero(features.crop_mask(xyz, self.grid))[0]
+        fr, _, rem, mos, mov, ind = frames[q]
+        xyz, keep = placed[w, n]
         if mode == "train":
           if keep.size == 0:
             continue
           sel = keep[rng.integers(0, keep.size, P)]
           valid[w, n] = True
         else:
-          if keep.size > P:
-            raise kitti_io.DataError(
-                f"{kitti_io.scan_path(s.path, s.indices[q])}: {keep.size} points inside the "
-                f"crop exceed data.eval_points={P}; raise data.eval_points "
-                f"(e.g. --config.data.eval_points={int(keep.size * 1.25)})")
           sel = keep
           valid[w, n, :sel.size] = True
         pts = xyz[sel]
-        if geom is not None and geom.jitter_std > 0 and rng is not None:
+        if geom is not None and geom.order == "authors":
+          # The authors' order: crop (above), jitter, then shift, scale, flips, yaw (augment.py);
+          # points may leave the crop and are then dropped by the network's projections.
+          if geom.jitter_std > 0:
+            pts = pts + rng.standard_normal(pts.shape, dtype=np.float32) * np.float32(geom.jitter_std)
+          mg = geom.matrix_4x4
+          pts = pts @ mg[:3, :3].T.astype(np.float32) + mg[:3, 3].astype(np.float32)
+        elif geom is not None and geom.jitter_std > 0 and rng is not None:
           # Per-point jitter after the (scale ~1) transform; clipped so the crop still holds.
           pts += rng.standard_normal(pts.shape, dtype=np.float32) * np.float32(geom.jitter_std)
           np.clip(pts, crop_lo, crop_hi, out=pts)
         feats[w, n, :sel.size] = features.point_features(pts, rem[sel], self.grid)
+        coords[w, n, :sel.size] = features.point_coords(pts, self.grid, self.sensor)
         if n == 0:
           mos_out[w, :sel.size] = mos[sel]
           mov_out[w, :sel.size] = mov[sel]
@@ -267,7 +316,8 @@ class SemanticKittiSequences:
       fr0 = frames[p][0]
       num_points.append(fr0.num_points)
       has_labels.append(fr0.sem_N is not None)
-    out = {"feats_FxPx7": feats, "valid_FxP": valid, "mos_P": mos_out, "movable_P": mov_out}
+    out = {"feats_FxPx7": feats, "valid_FxP": valid, "mos_P": mos_out, "movable_P": mov_out,
+           "coords_FxPx4": coords}
     if mode == "eval":
       out["index_P"] = index_out
       out["num_points"] = num_points

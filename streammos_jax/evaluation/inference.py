@@ -1,8 +1,14 @@
 """Streaming inference: frames in order, the feature memory carried by a jitted step.
 
-The memory is reset at the start of every sequence (ours; the released code never resets it) and,
-optionally, every `reset_every` frames (memory-length probes). With test-time augmentation the four
+The memory starts from the learned embedding at the first frame and then runs on across sequences
+as the released code does (`eval.reset_memory='never'`), or restarts at every sequence
+(`'sequence'`, ours), and optionally every `reset_every` frames (memory-length probes). With test-time augmentation the four
 x/y flips run as a batch of four, each with its own memory, and their softmax outputs are averaged.
+
+Windows come padded to a bucketed point count (`dataset.eval_pad_size`: data.eval_points, then
+powers of two times 1 or 1.5); the jitted step compiles once per bucket it meets (jax.jit keys its
+cache on the input shapes) and the memory's shape does not depend on it, so a stream may switch
+buckets from one frame to the next. `num_compilations(step_fn)` counts the compiled shapes.
 """
 from __future__ import annotations
 
@@ -14,7 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from streammos_jax.data.features import point_features
+from streammos_jax.data import label_maps
+from streammos_jax.data.features import point_coords, point_features
 from streammos_jax.data.loader import background
 from streammos_jax.model import streammos as model
 
@@ -33,6 +40,8 @@ class FrameResult:
   xyz_Nx3: np.ndarray          # the original scan, LiDAR frame of this scan
   pose_4x4: np.ndarray         # LiDAR-frame pose of this scan
   net_ms: float                # dispatch to result ready (overlaps the host work of the last frame)
+  sem_N: np.ndarray | None = None  # SemanticKITTI semantic id (label & 0xFFFF) per point, None without labels
+  pad_points: int = 0          # points per frame the network saw, padding included (the bucket)
 
 
 def make_eval_step(config):
@@ -49,17 +58,66 @@ def make_eval_step(config):
   return jax.jit(step)
 
 
+def num_compilations(step_fn) -> int:
+  """How many input shapes a step from `make_eval_step` has been compiled for (-1: unknown)."""
+  size = getattr(step_fn, "_cache_size", None)
+  return int(size()) if callable(size) else -1
+
+
+def _truth(dataset, seq: str, idx: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+  """(MOS labels, semantic ids) of the original scan, (None, None) without a .label file."""
+  if not dataset.has_labels(seq, idx):
+    return None, None
+  raw_labels = getattr(dataset, "raw_labels", None)
+  if raw_labels is None:
+    return dataset.labels(seq, idx), None
+  raw = raw_labels(seq, idx)
+  return label_maps.mos_lut(raw), label_maps.semantic(raw)
+
+
+RESETS = ("never", "sequence")
+RAW_LABELS = ("argmax3", "static_moving")
+
+
 def _flip_window(window: dict, config, tta: bool) -> dict:
-  """Adds the batch axis; with TTA, four flipped copies (features recomputed after the flip)."""
+  """Adds the batch axis; with TTA, four flipped copies (features and grid coordinates
+  recomputed after the flip, as the authors' `form_batch_tta`)."""
   feats, valid = window["feats_FxPx7"], window["valid_FxP"]
+  coords = window.get("coords_FxPx4")
   if not tta:
-    return {"feats_BxFxPx7": feats[None], "valid_BxFxP": valid[None]}
-  out = []
+    out = {"feats_BxFxPx7": feats[None], "valid_BxFxP": valid[None]}
+    if coords is not None:
+      out["coords_BxFxPx4"] = coords[None]
+    return out
+  fs, cs = [], []
   for sx, sy in FLIPS:
-    xyz = feats[..., :3] * np.array([sx, sy, 1.0], np.float32)
-    f = point_features(xyz.reshape(-1, 3), feats[..., 3].reshape(-1), config.grid).reshape(feats.shape)
-    out.append(np.where(valid[..., None], f, 0.0).astype(np.float32))
-  return {"feats_BxFxPx7": np.stack(out), "valid_BxFxP": np.stack([valid] * 4)}
+    xyz = (feats[..., :3] * np.array([sx, sy, 1.0], np.float32)).reshape(-1, 3)
+    f = point_features(xyz, feats[..., 3].reshape(-1), config.grid).reshape(feats.shape)
+    fs.append(np.where(valid[..., None], f, 0.0).astype(np.float32))
+    if coords is not None:
+      c = point_coords(xyz, config.grid, config.sensor).reshape(coords.shape)
+      cs.append(np.where(valid[..., None], c, 0.0).astype(np.float32))
+  out = {"feats_BxFxPx7": np.stack(fs), "valid_BxFxP": np.stack([valid] * 4)}
+  if cs:
+    out["coords_BxFxPx4"] = np.stack(cs)
+  return out
+
+
+def eval_switches(config) -> tuple[str, str]:
+  """(`eval.reset_memory`, `eval.raw_label`), checked; the defaults are the authors'.
+
+  reset_memory 'never' [code]: the feature memory runs on across sequences; 'sequence' (ours)
+  starts it from the learned embedding at every sequence. raw_label 'argmax3' [code]: argmax
+  over all three classes (class 0, unknown, can win); 'static_moving' (ours): argmax over
+  static and moving only.
+  """
+  reset = str(config.eval.get("reset_memory", "never"))
+  raw = str(config.eval.get("raw_label", "argmax3"))
+  if reset not in RESETS:
+    raise ValueError(f"eval.reset_memory={reset!r}; expected one of {RESETS}")
+  if raw not in RAW_LABELS:
+    raise ValueError(f"eval.raw_label={raw!r}; expected one of {RAW_LABELS}")
+  return reset, raw
 
 
 def stream_predictions(config, variables, dataset, sequences=None, max_frames: int = -1, tta: bool = False,
@@ -74,14 +132,17 @@ def stream_predictions(config, variables, dataset, sequences=None, max_frames: i
 
   def load():
     for seq, idx in frames:
-      truth = dataset.labels(seq, idx) if dataset.has_labels(seq, idx) else None
-      yield seq, idx, dataset.window(seq, idx, mode="eval"), dataset.scan(seq, idx), dataset.pose(seq, idx), truth
+      truth, sem = _truth(dataset, seq, idx)
+      yield (seq, idx, dataset.window(seq, idx, mode="eval"), dataset.scan(seq, idx), dataset.pose(seq, idx),
+             (truth, sem))
 
+  reset_mode, raw_label = eval_switches(config)
   pending = None
   prev_seq, since_reset = None, 0
   memory = None
   for seq, idx, window, scan, pose, truth in background(load()):
-    if seq != prev_seq or (reset_every > 0 and since_reset >= reset_every):
+    new_seq = seq != prev_seq and (memory is None or reset_mode == "sequence")
+    if new_seq or (reset_every > 0 and since_reset >= reset_every):
       memory = model.initial_memory(variables["params"], config, batch)
       since_reset = 0
     prev_seq = seq
@@ -90,13 +151,22 @@ def stream_predictions(config, variables, dataset, sequences=None, max_frames: i
     motion, movable, memory = step_fn(variables, memory, _flip_window(window, config, tta))
     if pending is not None:
       yield _finish(*pending)
-    pending = (seq, idx, window, scan, pose, truth, motion, movable, t0)
+    pending = (seq, idx, window, scan, pose, truth, motion, movable, t0, raw_label)
   if pending is not None:
     yield _finish(*pending)
 
 
-def _finish(seq, idx, window, scan, pose, truth, motion, movable, t0) -> FrameResult:
+def _labels(probs_PxK: np.ndarray, raw_label: str) -> np.ndarray:
+  """Class per point from softmax outputs (see `eval_switches`)."""
+  if raw_label == "argmax3":
+    return probs_PxK.argmax(-1).astype(np.int32)
+  return (1 + probs_PxK[:, 1:].argmax(-1)).astype(np.int32)   # class 0 never predicted
+
+
+def _finish(seq, idx, window, scan, pose, truth_sem, motion, movable, t0,
+            raw_label: str = "argmax3") -> FrameResult:
   motion = np.asarray(motion)
+  truth, sem = truth_sem
   net_ms = (time.perf_counter() - t0) * 1e3
   n = int(window["num_points"])
   index = window["index_P"]
@@ -104,10 +174,11 @@ def _finish(seq, idx, window, scan, pose, truth, motion, movable, t0) -> FrameRe
   probs = np.zeros((n, 3), np.float32)
   probs[index[keep]] = motion[keep]
   raw = np.zeros(n, np.int32)
-  raw[index[keep]] = 1 + motion[keep, 1:].argmax(-1)  # class 0 is "ignore", never a prediction
+  raw[index[keep]] = _labels(motion[keep], raw_label)
   mov = None
   if movable is not None:
     mov = np.zeros(n, np.int32)
-    mov[index[keep]] = 1 + np.asarray(movable)[keep, 1:].argmax(-1)
+    mov[index[keep]] = _labels(np.asarray(movable)[keep], raw_label)
   return FrameResult(seq=seq, idx=idx, raw_N=raw, probs_Nx3=probs, movable_N=mov, truth_N=truth,
-                     xyz_Nx3=scan[:, :3], pose_4x4=pose, net_ms=net_ms)
+                     xyz_Nx3=scan[:, :3], pose_4x4=pose, net_ms=net_ms, sem_N=sem,
+                     pad_points=int(index.shape[-1]))

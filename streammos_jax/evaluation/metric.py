@@ -99,3 +99,64 @@ class IoUAccumulator:
     """{'per_sequence': {seq: iou}, 'overall': iou} (JSON-friendly once keys are strings)."""
     return {"per_sequence": {str(k): v for k, v in self.per_sequence().items()},
             "overall": self.overall()}
+
+
+def precision_recall(conf: np.ndarray, cls: int = MOVING) -> tuple[float, float]:
+  """(TP / (TP + FP), TP / (TP + FN)) of class `cls` from conf[pred, truth]; NaN where undefined."""
+  conf = np.asarray(conf, np.int64)
+  tp = conf[cls, cls]
+  predicted, actual = conf[cls, :].sum(), conf[:, cls].sum()
+  return (float(tp) / float(predicted) if predicted else float("nan"),
+          float(tp) / float(actual) if actual else float("nan"))
+
+
+class SemanticErrorAccumulator:
+  """Moving-class errors counted by the TRUE SemanticKITTI semantic id of each point.
+
+  Over the points the benchmark counts (MOS truth != 0): a false positive is a point predicted
+  moving whose truth is static, a false negative a moving point predicted static or unknown, so
+  the totals equal the FP / FN of `confusion`. Points predicted moving whose truth is ignored
+  (MOS 0: unlabeled, outlier) are not errors; they are counted apart in `ignored_moving`.
+  """
+
+  def __init__(self, num_ids: int = 1 << 16):
+    self.num_ids = num_ids
+    self.fp_by_id = np.zeros(num_ids, np.int64)
+    self.fn_by_id = np.zeros(num_ids, np.int64)
+    self.tp_by_id = np.zeros(num_ids, np.int64)
+    self.ignored_moving = 0
+
+  def add(self, pred_N: np.ndarray, truth_N: np.ndarray, sem_N: np.ndarray) -> None:
+    """Adds one frame: predicted MOS, true MOS and true semantic ids, one per point."""
+    pred_N, truth_N = np.asarray(pred_N).reshape(-1), np.asarray(truth_N).reshape(-1)
+    sem_N = np.asarray(sem_N).reshape(-1).astype(np.int64)
+    if not pred_N.size == truth_N.size == sem_N.size:
+      raise ValueError(f"SemanticErrorAccumulator: {pred_N.size} predictions, {truth_N.size} labels, "
+                       f"{sem_N.size} semantic ids")
+    if sem_N.size and (sem_N.min() < 0 or sem_N.max() >= self.num_ids):
+      raise ValueError(f"SemanticErrorAccumulator: semantic ids must lie in [0, {self.num_ids})")
+    moving_pred, moving_truth = pred_N == MOVING, truth_N == MOVING
+    counted = truth_N != 0
+    self.fp_by_id += np.bincount(sem_N[moving_pred & counted & ~moving_truth], minlength=self.num_ids)
+    self.fn_by_id += np.bincount(sem_N[~moving_pred & moving_truth], minlength=self.num_ids)
+    self.tp_by_id += np.bincount(sem_N[moving_pred & moving_truth], minlength=self.num_ids)
+    self.ignored_moving += int((moving_pred & ~counted).sum())
+
+  @property
+  def fp(self) -> int:
+    return int(self.fp_by_id.sum())
+
+  @property
+  def fn(self) -> int:
+    return int(self.fn_by_id.sum())
+
+  def table(self) -> list[dict]:
+    """Rows {'id', 'fp', 'fp_share', 'fn', 'fn_share', 'tp'} for every id with an error or a TP,
+    most false positives first (shares are fractions of all FPs / FNs; NaN when there are none)."""
+    ids = np.nonzero(self.fp_by_id + self.fn_by_id + self.tp_by_id)[0]
+    fp, fn = self.fp, self.fn
+    rows = [{"id": int(i), "fp": int(self.fp_by_id[i]), "fn": int(self.fn_by_id[i]),
+             "tp": int(self.tp_by_id[i]),
+             "fp_share": float(self.fp_by_id[i]) / fp if fp else float("nan"),
+             "fn_share": float(self.fn_by_id[i]) / fn if fn else float("nan")} for i in ids]
+    return sorted(rows, key=lambda r: (-r["fp"], -r["fn"], r["id"]))

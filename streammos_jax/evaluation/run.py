@@ -14,7 +14,7 @@ import numpy as np
 from streammos_jax.data import kitti_io
 from streammos_jax.evaluation import voting
 from streammos_jax.evaluation.inference import stream_predictions
-from streammos_jax.evaluation.metric import IoUAccumulator
+from streammos_jax.evaluation.metric import IoUAccumulator, precision_recall
 
 VARIANTS = ("raw", "V", "VI")
 
@@ -40,12 +40,15 @@ def _pct(xs: list[float], q: float) -> float:
   return float(np.percentile(xs, q)) if xs else float("nan")
 
 
-def evaluate(config, variables, dataset, *, tta: bool = False, out_dir: str | None = None,
+def evaluate(config, variables, dataset, *, tta: bool | None = None, out_dir: str | None = None,
              render_dir: str | None = None, max_frames: int = -1, progress: bool = True,
-             results=None) -> dict:
-  """Streams every frame of `dataset`; returns IoUs per variant and sequence, and timings.
+             results=None, step_fn=None, on_frame=None) -> dict:
+  """Streams every frame of `dataset`; returns IoUs, precision and recall per variant, and timings.
 
-  `results` replaces the network with any iterator of FrameResult (the non-learned baseline).
+  `tta` None follows `eval.tta` (the authors' 4-flip test-time augmentation; on in the paper
+  config). `results` replaces the network with any iterator of FrameResult (the non-learned baseline).
+  `step_fn` reuses a jitted step from `inference.make_eval_step` (its compilations) across calls.
+  `on_frame(res, labels)` is called for every frame with its {variant: labels} (extra statistics).
   """
   from tqdm import tqdm
   head2 = bool(config.model.head2)
@@ -57,9 +60,12 @@ def evaluate(config, variables, dataset, *, tta: bool = False, out_dir: str | No
   prev_seq, labelled = None, False
   n_frames = len(dataset.frames) if max_frames <= 0 else min(max_frames, len(dataset.frames))
   t_prev = time.perf_counter()
+  if tta is None:
+    tta = bool(config.eval.get("tta", False))
   if results is None:
     results = stream_predictions(config, variables, dataset, max_frames=max_frames, tta=tta,
-                                 reset_every=config.eval.reset_memory_every)
+                                 reset_every=config.eval.reset_memory_every, step_fn=step_fn)
+  pad_sizes: set[int] = set()
   for res in tqdm(results,
                   total=n_frames, disable=not progress, desc="evaluate", dynamic_ncols=True):
     if res.seq != prev_seq:
@@ -69,6 +75,10 @@ def evaluate(config, variables, dataset, *, tta: bool = False, out_dir: str | No
     labels = refine(config, res, memory, head2)
     vote_ms.append((time.perf_counter() - t0) * 1e3)
     net_ms.append(res.net_ms)
+    if res.pad_points:
+      pad_sizes.add(int(res.pad_points))
+    if on_frame is not None:
+      on_frame(res, labels)
     final = labels["VI" if head2 else "V"]
     if res.truth_N is not None:
       labelled = True
@@ -82,7 +92,8 @@ def evaluate(config, variables, dataset, *, tta: bool = False, out_dir: str | No
     if render_dir:
       from streammos_jax.evaluation.render import save_bev
       save_bev(os.path.join(render_dir, res.seq, f"{res.idx:06d}.png"), res.xyz_Nx3, final, res.truth_N,
-               config.grid.crop_min, config.grid.crop_max)
+               config.grid.crop_min, config.grid.crop_max,
+               title=f"seq {res.seq} scan {res.idx:06d}: {'VI' if head2 else 'V'}")
     now = time.perf_counter()
     frame_ms.append((now - t_prev) * 1e3)
     t_prev = now
@@ -92,9 +103,14 @@ def evaluate(config, variables, dataset, *, tta: bool = False, out_dir: str | No
             "timing_ms": {"network_median": _pct(net_ms, 50), "network_p90": _pct(net_ms, 90),
                           "voting_median": _pct(vote_ms, 50), "voting_p90": _pct(vote_ms, 90),
                           "frame_median": _pct(frame_ms[1:], 50), "frame_p90": _pct(frame_ms[1:], 90)}}
+  if pad_sizes:
+    result["pad_sizes"] = sorted(pad_sizes)   # the point buckets the network was run at
   if labelled:
     result["moving_iou"] = {v: acc[v].overall() for v in variants}
     result["per_sequence"] = {v: acc[v].per_sequence() for v in variants}
+    pr = {v: precision_recall(acc[v].confusion()) for v in variants}
+    result["precision"] = {v: p for v, (p, _) in pr.items()}
+    result["recall"] = {v: r for v, (_, r) in pr.items()}
   return result
 
 
@@ -120,16 +136,22 @@ def format_table(result: dict) -> str:
     variants = list(result["moving_iou"])
     seqs = sorted(next(iter(result["per_sequence"].values())))
     names = {"raw": "raw network", "V": "StreamMOS-V (VBV)", "VI": "StreamMOS-VI (VBV+IBV)"}
-    head = f"{'moving IoU (%)':<26}" + "".join(f"{s:>8}" for s in seqs) + f"{'overall':>9}"
+    head = (f"{'moving IoU (%)':<26}" + "".join(f"{s:>8}" for s in seqs) + f"{'overall':>9}"
+            + f"{'precision':>11}{'recall':>8}")
     lines += [head, "-" * len(head)]
+    nan = float("nan")
     for v in variants:
       per = result["per_sequence"][v]
-      lines.append(f"{names[v]:<26}" + "".join(f"{100 * per[s]:>8.2f}" for s in seqs)
-                   + f"{100 * result['moving_iou'][v]:>9.2f}")
+      lines.append(f"{names.get(v, v):<26}" + "".join(f"{100 * per.get(s, nan):>8.2f}" for s in seqs)
+                   + f"{100 * result['moving_iou'][v]:>9.2f}"
+                   + f"{100 * result.get('precision', {}).get(v, nan):>11.2f}"
+                   + f"{100 * result.get('recall', {}).get(v, nan):>8.2f}")
   t = result["timing_ms"]
   lines.append(f"frames {result['frames']}; ms/frame network median {t['network_median']:.1f} "
                f"(p90 {t['network_p90']:.1f}), voting median {t['voting_median']:.1f} "
-               f"(p90 {t['voting_p90']:.1f}), whole frame median {t['frame_median']:.1f}")
+               f"(p90 {t['voting_p90']:.1f}), whole frame median {t['frame_median']:.1f}"
+               + (f"; points per frame padded to {', '.join(map(str, result['pad_sizes']))}"
+                  if result.get("pad_sizes") else ""))
   return "\n".join(lines)
 
 

@@ -1,0 +1,251 @@
+"""The real-data table: a checkpoint (or the non-learned baseline) on the real SemanticKITTI scans.
+
+    python -m streammos_jax.evaluation.real_table --checkpoint ckpt/ [--json real.json] [--render DIR]
+    python -m streammos_jax.evaluation.real_table --baseline [--checkpoint ckpt/ | --config configs/small.py]
+
+Streams ../shared/data/semantickitti-sample (sequence 00: 10 scans, 3 labelled; the unlabelled ones
+still pass through both memories but are not scored) and ../shared/data/semantickitti-mini
+(sequences 04, 05, 07, 10 labelled scans each) through the same evaluation as evaluate.py, with the
+checkpoint's own configuration (only the data root changes; real scans use the bucketed padding of
+`dataset.eval_pad_size`). Prints markdown: moving IoU of raw / V / VI per sequence and overall (one
+confusion matrix over all 33 labelled scans), precision and recall, and the false positives and
+false negatives by TRUE SemanticKITTI class. `--json FILE` writes the numbers.
+
+Measuring only: real scans never train, tune or select anything (the baseline's offsets and
+threshold default to the ones chosen on the simulator's val split). Renders of real frames
+(`--render`) fall under the KITTI licence: never commit them.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+
+from streammos_jax.evaluation import metric
+
+VARIANTS = ("raw", "V", "VI")   # as evaluation.run (not imported here: --help stays light)
+
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+DEFAULT_SAMPLE = os.path.join(REPO_ROOT, "..", "shared", "data", "semantickitti-sample")
+DEFAULT_MINI = os.path.join(REPO_ROOT, "..", "shared", "data", "semantickitti-mini")
+SAMPLE_SEQUENCES = ("00",)
+MINI_SEQUENCES = ("04", "05", "07")
+# The baseline's parameters as chosen on the simulator's val split (baseline.py docstring).
+BASELINE_OFFSETS = (5, 10, 15, 20)
+BASELINE_THRESHOLD_M = 0.4
+
+# SemanticKITTI semantic ids (semantic-kitti.yaml `labels`).
+SEMANTIC_NAMES = {
+    0: "unlabeled", 1: "outlier", 10: "car", 11: "bicycle", 13: "bus", 15: "motorcycle",
+    16: "on-rails", 18: "truck", 20: "other-vehicle", 30: "person", 31: "bicyclist",
+    32: "motorcyclist", 40: "road", 44: "parking", 48: "sidewalk", 49: "other-ground",
+    50: "building", 51: "fence", 52: "other-structure", 60: "lane-marking", 70: "vegetation",
+    71: "trunk", 72: "terrain", 80: "pole", 81: "traffic-sign", 99: "other-object",
+    252: "moving-car", 253: "moving-bicyclist", 254: "moving-person", 255: "moving-motorcyclist",
+    256: "moving-on-rails", 257: "moving-bus", 258: "moving-truck", 259: "moving-other-vehicle",
+}
+
+
+def semantic_name(sem_id: int) -> str:
+  return SEMANTIC_NAMES.get(int(sem_id), f"id-{int(sem_id)}")
+
+
+def real_table(config, variables, sources: list[tuple[str, list[str]]], *, predictions=None,
+               tta: bool | None = None, render_dir: str | None = None, max_frames: int = -1,
+               progress: bool = True) -> dict:
+  """Evaluates every (root, sequences) source in turn; returns the numbers of the real-data table.
+
+  `predictions(dataset)` replaces the network by an iterator of FrameResult (the baseline);
+  otherwise one jitted step (one compilation per point bucket) serves every source.
+  """
+  from streammos_jax.data.dataset import SemanticKittiSequences
+  from streammos_jax.data.label_maps import semantic
+  from streammos_jax.evaluation.inference import make_eval_step, num_compilations
+  from streammos_jax.evaluation.run import evaluate
+  head2 = bool(config.model.head2)
+  variants = [v for v in VARIANTS if v != "VI" or head2]
+  iou = {v: metric.IoUAccumulator() for v in variants}
+  errors = {v: metric.SemanticErrorAccumulator() for v in variants}
+  step_fn = make_eval_step(config) if predictions is None else None
+  counts = {"frames": 0, "labelled": 0}
+  per_source, seen_seqs = [], set()
+  for root, seqs in sources:
+    dup = seen_seqs.intersection(seqs)
+    if dup:
+      raise ValueError(f"{root}: sequence {sorted(dup)[0]} already read from another folder")
+    seen_seqs.update(seqs)
+    cfg = config.copy_and_resolve_references()
+    with cfg.unlocked():
+      cfg.data.root = root
+    dataset = SemanticKittiSequences(root, list(seqs), cfg)
+
+    def on_frame(res, labels, dataset=dataset):
+      counts["frames"] += 1
+      if res.truth_N is None:
+        return
+      counts["labelled"] += 1
+      sem = res.sem_N
+      if sem is None:   # e.g. the baseline's FrameResults
+        sem = semantic(dataset.raw_labels(res.seq, res.idx))
+      for v in variants:
+        iou[v].add(res.seq, labels[v], res.truth_N)
+        errors[v].add(labels[v], res.truth_N, sem)
+
+    results = None if predictions is None else predictions(dataset)
+    out = evaluate(cfg, variables, dataset, tta=tta, render_dir=render_dir, max_frames=max_frames,
+                   progress=progress, results=results, step_fn=step_fn, on_frame=on_frame)
+    per_source.append({"root": os.path.normpath(root), "sequences": list(seqs), "frames": out["frames"],
+                       "timing_ms": out["timing_ms"], "pad_sizes": out.get("pad_sizes", [])})
+  result = {"variants": variants, "sources": per_source, "frames": counts["frames"],
+            "labelled_frames": counts["labelled"],
+            "sequences": sorted({s for _, seqs in sources for s in seqs})}
+  if step_fn is not None:
+    result["compilations"] = num_compilations(step_fn)
+  if counts["labelled"]:
+    result["moving_iou"] = {v: {**{str(s): x for s, x in iou[v].per_sequence().items()},
+                                "overall": iou[v].overall()} for v in variants}
+    result["confusion"] = {v: iou[v].confusion().tolist() for v in variants}
+    pr = {v: metric.precision_recall(iou[v].confusion()) for v in variants}
+    result["precision"] = {v: p for v, (p, _) in pr.items()}
+    result["recall"] = {v: r for v, (_, r) in pr.items()}
+    result["errors_by_class"] = {v: [{"name": semantic_name(r["id"]), **r} for r in errors[v].table()]
+                                 for v in variants}
+    result["fp"] = {v: errors[v].fp for v in variants}
+    result["fn"] = {v: errors[v].fn for v in variants}
+    result["ignored_moving"] = {v: errors[v].ignored_moving for v in variants}
+  return result
+
+
+def _pct(x: float) -> str:
+  return "—" if x is None or not np.isfinite(x) else f"{100 * x:.2f}"
+
+
+def format_markdown(result: dict, heading: str = "") -> str:
+  """The markdown tables of `real_table`'s result."""
+  lines = [heading] if heading else []
+  lines.append(f"{result['frames']} frames streamed, {result['labelled_frames']} labelled and scored "
+               f"(sequences {', '.join(result['sequences'])}).")
+  if not result.get("moving_iou"):
+    return "\n".join(lines + ["No labelled frame: nothing to score."])
+  seqs = result["sequences"]
+  names = {"raw": "raw", "V": "V (VBV)", "VI": "VI (VBV+IBV)"}
+  lines += ["", "| moving IoU (%) | " + " | ".join(seqs) + " | overall | precision (%) | recall (%) |",
+            "|---" * (len(seqs) + 4) + "|"]
+  for v in VARIANTS:
+    if v not in result["variants"]:
+      lines.append(f"| {names[v]} | " + " | ".join("—" for _ in range(len(seqs) + 3)) + " |")
+      continue
+    m = result["moving_iou"][v]
+    lines.append(f"| {names[v]} | " + " | ".join(_pct(m.get(s, float("nan"))) for s in seqs)
+                 + f" | {_pct(m['overall'])} | {_pct(result['precision'][v])} | {_pct(result['recall'][v])} |")
+  variants = result["variants"]
+  rows: dict[int, dict] = {}
+  for v in variants:
+    for r in result["errors_by_class"][v]:
+      rows.setdefault(r["id"], {})[v] = r
+  order = sorted(rows, key=lambda i: (-rows[i].get(variants[-1], {}).get("fp", 0), i))
+  lines += ["", "False positives (static points called moving) and false negatives (moving points "
+            "missed) by true SemanticKITTI class, over the labelled frames:", "",
+            "| true class (id) | " + " | ".join(f"FP {v} | % of FP {v}" for v in variants) + " | "
+            + " | ".join(f"FN {v}" for v in variants) + " |",
+            "|---" * (1 + 3 * len(variants)) + "|"]
+  for i in order:
+    cells = []
+    for v in variants:
+      r = rows[i].get(v, {"fp": 0, "fp_share": float("nan")})
+      cells += [f"{r['fp']:,}", _pct(r["fp_share"]) if r["fp"] else "0.00"]
+    cells += [f"{rows[i].get(v, {'fn': 0})['fn']:,}" for v in variants]
+    lines.append(f"| {semantic_name(i)} ({i}) | " + " | ".join(cells) + " |")
+  lines.append("| **total** | " + " | ".join(f"{result['fp'][v]:,} | 100.00" for v in variants) + " | "
+               + " | ".join(f"{result['fn'][v]:,}" for v in variants) + " |")
+  lines += ["", "Predicted moving on points the benchmark ignores (unlabeled / outlier, not errors): "
+            + ", ".join(f"{v} {result['ignored_moving'][v]:,}" for v in variants) + "."]
+  def timing_of(s: dict) -> str:
+    what = "network" if s["pad_sizes"] else "prediction"
+    pad = f", points padded to {', '.join(map(str, s['pad_sizes']))}" if s["pad_sizes"] else ""
+    return (f"{os.path.basename(s['root'])}: {what} median {s['timing_ms']['network_median']:.1f} ms, "
+            f"voting median {s['timing_ms']['voting_median']:.1f} ms{pad}")
+  timing = "; ".join(timing_of(s) for s in result["sources"])
+  lines += ["", f"Per frame: {timing}."]
+  return "\n".join(lines)
+
+
+def _parse_args(argv):
+  p = argparse.ArgumentParser(prog="python -m streammos_jax.evaluation.real_table",
+                              description=__doc__.splitlines()[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("--checkpoint", default=None, help="workdir written by train.py")
+  p.add_argument("--stage", type=int, default=None, choices=(1, 2), help="default: the newest stage")
+  p.add_argument("--baseline", action="store_true",
+                 help="the non-learned distance baseline instead of the network (its config: the "
+                      "checkpoint's when given, else --config)")
+  p.add_argument("--config", default=None, help="config file (baseline without a checkpoint: "
+                                                "default configs/small.py)")
+  p.add_argument("--offsets", default=",".join(map(str, BASELINE_OFFSETS)),
+                 help="baseline past-frame offsets (default: the simulator-val choice)")
+  p.add_argument("--threshold", type=float, default=BASELINE_THRESHOLD_M, help="baseline threshold (m)")
+  p.add_argument("--sample-root", default=DEFAULT_SAMPLE, help="real sample with sequence 00")
+  p.add_argument("--mini-root", default=DEFAULT_MINI, help="real mini set with sequences 04, 05, 07")
+  p.add_argument("--json", default=None, metavar="FILE", help="write the numbers here as JSON")
+  p.add_argument("--render", default=None, metavar="DIR", help="BEV PNGs and IoU plots (never commit them)")
+  p.add_argument("--tta", action=argparse.BooleanOptionalAction, default=None,
+                 help="4-flip test-time augmentation (default: the config's eval.tta)")
+  p.add_argument("--max-frames", type=int, default=-1, help="per folder (smoke runs)")
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+  p.add_argument("--no-progress", action="store_true")
+  args = p.parse_args(argv)
+  if args.checkpoint is None and not args.baseline:
+    p.error("give --checkpoint WORKDIR (or --baseline)")
+  try:
+    args.offsets = tuple(int(o) for o in args.offsets.split(",") if o.strip())
+  except ValueError:
+    p.error(f"--offsets: expected e.g. 5,10,15,20, got {args.offsets!r}")
+  return args
+
+
+def main(argv: list[str] | None = None) -> int:
+  args = _parse_args(argv)
+  from streammos_jax import cli
+  cli.enable_compilation_cache()
+  try:
+    variables, predictions, stage, step_dir = None, None, None, None
+    if args.checkpoint is not None and not (args.baseline and args.config):
+      from streammos_jax.evaluation.checkpoint_loading import load_model
+      config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage)
+    else:
+      from streammos_jax.config import load_config
+      config = load_config(args.config or os.path.join(REPO_ROOT, "configs", "small.py"))
+    cli.apply_overrides(config, args.set)
+    if args.baseline:
+      from streammos_jax.evaluation.baseline import baseline_predictions
+      config.model.head2 = False   # no movable head: raw and V only
+      variables = None
+      predictions = lambda ds: baseline_predictions(config, ds, args.threshold, offsets=args.offsets,
+                                                    max_frames=args.max_frames)
+    sources = [(args.sample_root, list(SAMPLE_SEQUENCES)), (args.mini_root, list(MINI_SEQUENCES))]
+    result = real_table(config, variables, sources, predictions=predictions, tta=args.tta,
+                        render_dir=args.render, max_frames=args.max_frames, progress=not args.no_progress)
+  except cli.user_errors() + (ValueError,) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+  if args.baseline:
+    what = (f"non-learned baseline (offsets {','.join(map(str, args.offsets))}, threshold "
+            f"{args.threshold:g} m; rows raw / V = the baseline without / with voxel voting)")
+    result.update({"method": "distance_baseline", "offsets": list(args.offsets), "threshold_m": args.threshold})
+  else:
+    what = f"checkpoint {step_dir} (stage {stage})"
+    result.update({"method": "network", "checkpoint": step_dir, "stage": stage})
+  result["config"] = config.get("name", None)
+  print(format_markdown(result, f"Real SemanticKITTI scans, {what}, config {result['config']}:\n"))
+  if args.json:
+    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+    with open(args.json, "w") as f:
+      json.dump(result, f, indent=1, default=float, sort_keys=True)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
