@@ -1,0 +1,97 @@
+"""Moving-object segmentation of your own scans, no poses needed.
+
+    python -m streammos_jax.pipeline SCANS --checkpoint ckpt/ --out OUT [--write-static] [--rerun run.rrd]
+    streammos-pipeline SCANS --checkpoint ckpt/ --out OUT         (the same, after pip install)
+
+SCANS: a folder of .bin (KITTI float32 x, y, z, remission), .pcd or .ply scans in time order
+(natural sort of the names), or a SemanticKITTI sequence folder (velodyne/, poses.txt, calib.txt,
+labels/). Poses come from SCANS/poses.txt (with calib.txt's Tr, identity without one) when present;
+otherwise KISS-ICP estimates them and writes OUT/poses.txt and OUT/calib.txt (KITTI format).
+Writes OUT/predictions/<scan>.label (SemanticKITTI ids: 0 unknown, 9 static, 251 moving),
+with --write-static OUT/static/<scan> (the scan without moving points, same format), and
+OUT/summary.json (also printed as the last line). With labels/ the moving IoU is reported.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+  prog = "streammos-pipeline" if os.path.basename(sys.argv[0]).startswith("streammos-pipeline") \
+      else "python -m streammos_jax.pipeline"
+  p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0],
+                              epilog="\n".join(__doc__.splitlines()[1:]),
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  p.add_argument("scans", metavar="SCANS",
+                 help="folder of .bin / .pcd / .ply scans, or a SemanticKITTI sequence")
+  p.add_argument("--checkpoint", default="ckpt", help="workdir written by train.py (default: ckpt)")
+  p.add_argument("--out", required=True, help="output folder")
+  p.add_argument("--config", default=None, help="config file to use instead of the checkpoint's own")
+  p.add_argument("--stage", type=int, default=None, choices=(1, 2), help="default: the newest stage")
+  p.add_argument("--poses", default="auto", choices=("auto", "file", "kiss-icp"),
+                 help="auto: SCANS/poses.txt when present, else KISS-ICP; kiss-icp: always estimate "
+                      "(and report the ATE against poses.txt when there is one)")
+  p.add_argument("--odometry-max-range", type=float, default=100.0, metavar="M",
+                 help="KISS-ICP max range in m (its voxel size is 1/100 of it; default 100)")
+  p.add_argument("--odometry-thin-ground", action="store_true",
+                 help="keep only every 30th ground point for KISS-ICP "
+                      "(for flat synthetic ground, e.g. the simulator's)")
+  p.add_argument("--write-static", action="store_true", help="write static-only scans to OUT/static/")
+  p.add_argument("--rerun", default=None, metavar="FILE.rrd",
+                 help="write a Rerun recording (open: rerun FILE.rrd)")
+  p.add_argument("--variant", default=None, choices=("raw", "V", "VI"),
+                 help="labels to write (default: VI with a stage-2 checkpoint, else V)")
+  p.add_argument("--tta", action="store_true", default=None,
+                 help="4-flip test-time augmentation (default: the config's eval.tta)")
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                 help="override a config value, e.g. --set eval.memory_frames=4 (repeatable)")
+  p.add_argument("--no-progress", action="store_true", help="no progress bars")
+  return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+  """Console entry point (`streammos-pipeline`); returns the exit status."""
+  args = parse_args(argv)
+  from streammos_jax import cli
+  cli.enable_compilation_cache()
+  try:
+    from streammos_jax.evaluation.checkpoint_loading import load_model
+    from streammos_jax.pipeline.runner import run_pipeline
+    from streammos_jax.pipeline.source import open_folder
+    folder = open_folder(args.scans)   # bad input stops here, before the checkpoint is loaded
+    config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage)
+    cli.apply_overrides(config, args.set)
+    summary = run_pipeline(folder, config, variables, args.out,
+                           config_name=str(config.get("name", "config")),
+                           poses_mode=args.poses, write_static=args.write_static, rerun_path=args.rerun,
+                           variant=args.variant, tta=args.tta, progress=not args.no_progress,
+                           odometry_max_range=args.odometry_max_range,
+                           odometry_thin_ground=args.odometry_thin_ground,
+                           warn=lambda msg: print(msg, file=sys.stderr, flush=True))
+  except cli.user_errors() as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+  summary.update({"checkpoint": step_dir, "stage": stage})
+  _print_summary(summary)
+  return 0
+
+
+def _print_summary(s: dict) -> None:
+  poses = s["poses"]
+  line = f"{s['frames']} scans from {s['scans']}: {s['frames_per_s']:.2f} frames/s; poses: {poses['source']}"
+  if "written" in poses:
+    line += f" (written to {poses['written']})"
+  if "ate_m_vs_file" in poses:
+    line += f", ATE {poses['ate_m_vs_file']:.3f} m against poses.txt"
+  print(line)
+  if "moving_iou" in s:
+    print("moving IoU (%) over " + f"{s['labelled_frames']} labelled scans: "
+          + ", ".join(f"{k} {100 * v:.2f}" for k, v in s["moving_iou"].items()))
+  print(json.dumps(s, default=float, sort_keys=True))
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,175 @@
+"""The pipeline's body: a folder of scans in, labels (and static scans, a recording) out.
+
+Poses from poses.txt when present, else KISS-ICP (written to OUT/poses.txt + OUT/calib.txt);
+then the evaluation's own streaming (`inference.stream_predictions`) and voting (`run.refine`)
+over the dataset's windows (`source.ScanFolderSequences`). Writes, per scan in time order:
+OUT/predictions/<stem>.label (SemanticKITTI ids 0 / 9 / 251) and, with `write_static`,
+OUT/static/<stem><ext>: the scan without its moving points (non-finite points dropped).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from typing import Callable
+
+import numpy as np
+
+from streammos_jax.data import kitti_io
+from streammos_jax.evaluation import voting
+from streammos_jax.evaluation.metric import IoUAccumulator
+from streammos_jax.pipeline import formats, odometry, sensor_fit, source
+
+POINTS_MULTIPLE = 1024   # eval_points is the largest scan rounded up to this
+
+
+def fit_eval_points(config, folder: source.ScanFolder) -> int:
+  """Raises config.data.eval_points to hold the largest scan (rounded up) so that no scan is refused;
+  a config value that already holds it is kept (one compiled shape per config)."""
+  n = max(int(config.data.eval_points), -(-max(folder.num_points) // POINTS_MULTIPLE) * POINTS_MULTIPLE)
+  with config.unlocked():
+    config.data.eval_points = int(n)
+  return int(n)
+
+
+def resolve_poses(folder: source.ScanFolder, out_dir: str, mode: str, progress: bool,
+                  max_range: float, thin_ground: bool = False) -> tuple[np.ndarray, dict]:
+  """(LiDAR poses [S, 4, 4], info). mode: 'auto' (file if present, else KISS-ICP), 'file', 'kiss-icp'."""
+  if mode not in ("auto", "file", "kiss-icp"):
+    raise ValueError(f"poses mode must be auto, file or kiss-icp, got {mode!r}")
+  given = folder.given_poses()
+  if mode == "file" and given is None:
+    raise kitti_io.DataError(f"{os.path.join(folder.path, 'poses.txt')}: missing (needed by --poses file)")
+  if given is not None and mode != "kiss-icp":
+    return given, {"source": folder.poses_path}
+  from tqdm import tqdm
+  bar = tqdm(total=len(folder.files), desc="odometry (KISS-ICP)", unit="frame", disable=not progress,
+             dynamic_ncols=True)
+  t0 = time.perf_counter()
+  scans = (formats.read_points(f)[0] for f in folder.files)
+  poses = odometry.kiss_icp_poses(scans, max_range=max_range, thin_ground_points=thin_ground,
+                                  on_frame=lambda _: bar.update(1))
+  bar.close()
+  seconds = time.perf_counter() - t0
+  tr = folder.tr_4x4()
+  path = odometry.write_kitti_poses(out_dir, poses, tr)
+  info = {"source": "kiss-icp", "written": path, "odometry_ms_per_frame": 1e3 * seconds / len(poses),
+          "thin_ground": thin_ground}
+  if given is not None:
+    info["ate_m_vs_file"] = odometry.ate_rmse(poses, given)
+  if not folder.calib_path:
+    info["calib"] = "identity Tr (no calib.txt)"
+  return poses, info
+
+
+def run_pipeline(scans: str | source.ScanFolder, config, variables, out_dir: str, *,
+                 config_name: str = "config",
+                 poses_mode: str = "auto", write_static: bool = False, rerun_path: str | None = None,
+                 variant: str | None = None, tta: bool | None = None, progress: bool = True,
+                 odometry_max_range: float = 100.0, odometry_thin_ground: bool = False,
+                 warn: Callable[[str], None] = print) -> dict:
+  """Runs the whole pipeline on SCANS; returns a JSON-friendly summary (also OUT/summary.json).
+
+  `tta` None follows the config's `eval.tta` (as evaluate.py does).
+  """
+  from tqdm import tqdm
+  from streammos_jax.evaluation.inference import stream_predictions
+  from streammos_jax.evaluation.run import refine
+  folder = scans if isinstance(scans, source.ScanFolder) else source.open_folder(scans)
+  head2 = bool(config.model.head2)
+  variants = ["raw", "V"] + (["VI"] if head2 else [])
+  variant = variant or variants[-1]
+  if variant not in variants:
+    raise kitti_io.DataError(f"{folder.path}: variant '{variant}' needs a stage-2 checkpoint "
+                             f"(this one gives {', '.join(variants)})")
+  os.makedirs(out_dir, exist_ok=True)
+  eval_points = fit_eval_points(config, folder)
+  warnings = []
+
+  def note(msg: str) -> None:
+    warnings.append(msg)
+    warn(msg)
+
+  if not folder.has_intensity:
+    note(f"warning: {folder.scan_dir}: some scans have no intensity field "
+         f"({' / '.join(formats.INTENSITY_NAMES)}); their remission is set to 0")
+  picks = sorted({0, len(folder.files) // 2, len(folder.files) - 1})
+  fit = sensor_fit.check([formats.read_points(folder.files[k])[0][:, :3] for k in picks],
+                         folder.num_points, config.sensor, config_name)
+  if fit:
+    note(fit)
+  poses, pose_info = resolve_poses(folder, out_dir, poses_mode, progress, odometry_max_range,
+                                   odometry_thin_ground)
+  dataset = source.ScanFolderSequences(folder, poses, config)
+  recorder = None
+  if rerun_path:
+    from streammos_jax.pipeline.recording import Recorder
+    os.makedirs(os.path.dirname(os.path.abspath(rerun_path)), exist_ok=True)
+    recorder = Recorder(rerun_path)
+  acc = {v: IoUAccumulator() for v in variants}
+  memory = voting.LongTermMemory(config.eval.memory_frames)
+  first_inv = np.linalg.inv(poses[0])
+  net_ms, vote_ms, frame_ms = [], [], []
+  bar = tqdm(total=len(folder.files), desc="segment", unit="frame", disable=not progress,
+             dynamic_ncols=True)
+  t_start = t_prev = time.perf_counter()
+  if tta is None:
+    tta = bool(config.eval.get("tta", False))
+  results = stream_predictions(config, variables, dataset, tta=tta,
+                               reset_every=int(config.eval.get("reset_memory_every", -1)))
+  try:
+    for res in results:
+      t0 = time.perf_counter()
+      labels = refine(config, res, memory, head2)
+      vote_ms.append((time.perf_counter() - t0) * 1e3)
+      net_ms.append(res.net_ms)
+      final = labels[variant]
+      _write_frame(out_dir, dataset, res.idx, final, write_static)
+      if res.truth_N is not None:
+        for v in variants:
+          acc[v].add(source.SEQ, labels[v], res.truth_N)
+      now = time.perf_counter()
+      frame_ms.append((now - t_prev) * 1e3)
+      t_prev = now
+      if recorder is not None:
+        recorder.log_frame(res.idx, res.xyz_Nx3, final, res.truth_N, first_inv @ res.pose_4x4,
+                           {"network": net_ms[-1], "voting": vote_ms[-1], "frame": frame_ms[-1]})
+      bar.update(1)
+      bar.set_postfix(fps=f"{len(frame_ms) / (now - t_start):.2f}")
+  finally:
+    bar.close()
+    if recorder is not None:
+      recorder.close()
+  total_s = time.perf_counter() - t_start
+  summary = {"scans": folder.path, "frames": len(frame_ms), "format": folder.ext, "variant": variant,
+             "eval_points": eval_points, "poses": pose_info, "warnings": warnings,
+             "predictions": os.path.join(out_dir, "predictions"),
+             "frames_per_s": len(frame_ms) / total_s if total_s > 0 else float("nan"),
+             "timing_ms": {"network_median": _median(net_ms), "voting_median": _median(vote_ms),
+                           "frame_median": _median(frame_ms[1:])}}
+  if write_static:
+    summary["static"] = os.path.join(out_dir, "static")
+  if rerun_path:
+    summary["rerun"] = rerun_path
+  if folder.label_files:
+    summary["labelled_frames"] = len(folder.label_files)
+    summary["moving_iou"] = {v: acc[v].overall() for v in variants}
+  with open(os.path.join(out_dir, "summary.json"), "w") as f:
+    json.dump(summary, f, indent=1, default=float)
+  return summary
+
+
+def _write_frame(out_dir: str, dataset: source.ScanFolderSequences, idx: int, labels_N: np.ndarray,
+                 write_static: bool) -> None:
+  """OUT/predictions/<stem>.label and, when asked, OUT/static/<stem><ext> (finite, not moving)."""
+  folder = dataset.folder
+  stem = folder.stems[idx]
+  kitti_io.write_predictions(os.path.join(out_dir, "predictions", stem + ".label"), labels_N)
+  if write_static:
+    scan = dataset.scan(source.SEQ, idx)
+    keep = (labels_N != 2) & np.all(np.isfinite(scan), axis=1)
+    formats.write_points(os.path.join(out_dir, "static", stem + folder.ext), scan[keep])
+
+
+def _median(xs: list[float]) -> float:
+  return float(np.median(xs)) if xs else float("nan")

@@ -1,0 +1,154 @@
+"""A folder of scans as a sequence: its files in time order, poses when given, labels when present.
+
+SCANS is either a SemanticKITTI sequence folder (velodyne/, and maybe poses.txt, calib.txt,
+labels/) or a plain folder of .bin / .pcd / .ply files (one format; a poses.txt beside them is
+used too). Files are ordered by natural sort of their names (scan_2 before scan_10).
+`ScanFolderSequences` is the dataset's window machinery over such a folder: it subclasses
+`SemanticKittiSequences` and replaces only where frames, poses and labels come from.
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+import os
+import re
+import threading
+
+import numpy as np
+
+from streammos_jax.data import dataset as dataset_lib
+from streammos_jax.data import kitti_io, label_maps
+from streammos_jax.data.kitti_io import DataError
+from streammos_jax.pipeline import formats
+
+SEQ = "scans"  # the one sequence name of a folder
+
+
+@dataclasses.dataclass
+class ScanFolder:
+  """What was found in SCANS."""
+  path: str                       # SCANS
+  scan_dir: str                   # folder holding the scan files (SCANS or SCANS/velodyne)
+  files: list[str]                # scan paths, time order
+  ext: str                        # '.bin', '.pcd' or '.ply'
+  num_points: list[int]           # from the headers
+  has_intensity: bool             # every file has an intensity field
+  poses_path: str | None          # poses.txt when present
+  calib_path: str | None          # calib.txt when present
+  label_files: dict[int, str]     # frame position -> .label path (SemanticKITTI folders)
+
+  @property
+  def stems(self) -> list[str]:
+    """File names without extension, time order (the output files' names)."""
+    return [os.path.splitext(os.path.basename(f))[0] for f in self.files]
+
+  def tr_4x4(self) -> np.ndarray:
+    """LiDAR-to-camera Tr of calib.txt, identity without one."""
+    return kitti_io.read_calib(self.calib_path)["Tr"] if self.calib_path else np.eye(4)
+
+  def given_poses(self) -> np.ndarray | None:
+    """LiDAR-frame poses [S, 4, 4] from poses.txt (camera frame, with Tr), or None."""
+    if not self.poses_path:
+      return None
+    cam = kitti_io.read_camera_poses(self.poses_path)
+    if cam.shape[0] < len(self.files):
+      raise DataError(f"{self.poses_path}: has {cam.shape[0]} poses for {len(self.files)} scans in "
+                      f"{self.scan_dir}; need one pose per scan (or remove it to estimate poses)")
+    tr = self.tr_4x4()
+    return np.einsum("ij,sjk,kl->sil", np.linalg.inv(tr), cam[:len(self.files)], tr)
+
+
+def _natural_key(name: str):
+  return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def open_folder(path: str) -> ScanFolder:
+  """Finds and checks (headers and sizes) every scan of SCANS; one-line DataError on bad input."""
+  if not os.path.isdir(path):
+    raise DataError(f"{path}: not a folder of scans")
+  kitti = os.path.isdir(os.path.join(path, "velodyne"))
+  scan_dir = os.path.join(path, "velodyne") if kitti else path
+  names = sorted((n for n in os.listdir(scan_dir) if os.path.isfile(os.path.join(scan_dir, n))
+                  and not n.startswith(".")), key=_natural_key)
+  scans = [n for n in names if os.path.splitext(n)[1].lower() in formats.EXTENSIONS]
+  if not scans:
+    hint = (f"; this is a SemanticKITTI root, give one sequence: {os.path.join(path, 'sequences', 'XX')}"
+            if os.path.isdir(os.path.join(path, "sequences")) else "")
+    raise DataError(f"{scan_dir}: no scans (.bin, .pcd or .ply files) found{hint}")
+  exts = collections.Counter(os.path.splitext(n)[1].lower() for n in scans)
+  if len(exts) > 1:
+    main = exts.most_common(1)[0][0]
+    odd = next(n for n in scans if os.path.splitext(n)[1].lower() != main)
+    raise DataError(f"{os.path.join(scan_dir, odd)}: mixed scan formats in {scan_dir} "
+                    f"({', '.join(f'{c} {e}' for e, c in exts.items())}); use one format per folder")
+  files = [os.path.join(scan_dir, n) for n in scans]
+  infos = [formats.read_header(f) for f in files]
+  for f, info in zip(files, infos):
+    if info.num_points == 0:
+      raise DataError(f"{f}: holds no points")
+  poses = os.path.join(path, "poses.txt")
+  calib = os.path.join(path, "calib.txt")
+  labels = {}
+  if kitti:
+    for k, f in enumerate(files):
+      lp = os.path.join(path, "labels", os.path.splitext(os.path.basename(f))[0] + ".label")
+      if os.path.isfile(lp):
+        labels[k] = lp
+  return ScanFolder(path, scan_dir, files, next(iter(exts)), [i.num_points for i in infos],
+                    all(i.has_intensity for i in infos), poses if os.path.isfile(poses) else None,
+                    calib if os.path.isfile(calib) else None, labels)
+
+
+class ScanFolderSequences(dataset_lib.SemanticKittiSequences):
+  """The dataset's windows (frames moved into the current frame with poses) over a ScanFolder.
+
+  One sequence, SEQ, whose frame numbers are positions 0..S-1 in time order.
+  """
+
+  def __init__(self, folder: ScanFolder, poses_Sx4x4: np.ndarray, config, cache_scans: int = 6):
+    self.folder = folder
+    self._poses = np.asarray(poses_Sx4x4, np.float64)
+    self._scan_cache: collections.OrderedDict = collections.OrderedDict()
+    self._scan_cache_size = cache_scans
+    self._scan_lock = threading.Lock()
+    super().__init__(folder.path, [SEQ], config)
+
+  def __getstate__(self):
+    state = super().__getstate__()
+    state["_scan_cache"] = collections.OrderedDict()
+    del state["_scan_lock"]
+    return state
+
+  def __setstate__(self, state):
+    super().__setstate__(state)
+    self._scan_lock = threading.Lock()
+
+  def _open_sequence(self, seq: str):
+    n = len(self.folder.files)
+    if self._poses.shape != (n, 4, 4):
+      raise DataError(f"{self.folder.path}: {self._poses.shape[0]} poses for {n} scans")
+    return dataset_lib._Sequence(seq, self.folder.path, list(range(n)), self._poses,
+                                 set(self.folder.label_files))
+
+  def scan(self, seq: str, idx: int) -> np.ndarray:
+    """Original scan float32 [N, 4] of frame position idx (a few recent scans are cached)."""
+    with self._scan_lock:
+      if idx in self._scan_cache:
+        self._scan_cache.move_to_end(idx)
+        return self._scan_cache[idx]
+    pts, _ = formats.read_points(self.folder.files[idx])
+    with self._scan_lock:
+      self._scan_cache[idx] = pts
+      while len(self._scan_cache) > self._scan_cache_size:
+        self._scan_cache.popitem(last=False)
+    return pts
+
+  def raw_labels(self, seq: str, idx: int, n_points: int | None = None) -> np.ndarray | None:
+    path = self.folder.label_files.get(idx)
+    if path is None:
+      return None
+    return kitti_io.read_labels(path, self.folder.num_points[idx] if n_points is None else n_points)
+
+  def labels(self, seq: str, idx: int) -> np.ndarray:
+    raw = self.raw_labels(seq, idx)
+    return np.zeros(self.folder.num_points[idx], np.int32) if raw is None else label_maps.mos_lut(raw)
