@@ -180,3 +180,135 @@ def test_moving_rule_and_stop_and_go():
   stop_and_go = vehicles & (ag.speed.min(0) < 0.1) & (ag.speed.max(0) > 2.0)
   assert stop_and_go.sum() >= 3
   assert w.ego_speed.max() <= 15.5 and w.ego_speed.min() >= 0.0
+
+
+# ----------------------------------------------------------------------------- kitti preset
+
+KITTI_ALLOWED = {0, 10, 11, 13, 18, 20, 30, 31, 32, 40, 44, 48, 49, 50, 51, 52, 70, 71, 72, 80,
+                 81, 99, 252, 253, 254, 255, 257, 258, 259}
+KITTI_COLUMNS = 543                  # a quarter of the HDL-64E's 2172 firings: fast tests
+
+
+@pytest.fixture(scope="module")
+def kitti_root(tmp_path_factory) -> str:
+  from streammos_jax.synthetic import kitti_sim
+  root = str(tmp_path_factory.mktemp("kitti"))
+  for seq in ("12", "13"):
+    kitti_sim.write_sequence(root, seq, 3, seed=0, columns=KITTI_COLUMNS,
+                             drift=simulate._drift, calib=simulate.kitti_calib)
+  return root
+
+
+def test_kitti_sensor_geometry():
+  """64 lasers in two blocks (~1/3 and ~1/2 deg apart) over about +2 .. -24.5 deg, 2172 firings
+  per turn in KITTI order (ring-major, azimuth from just left of ahead, counter-clockwise)."""
+  from streammos_jax.synthetic import hdl64e
+  el = hdl64e.ELEVATION_DEG
+  assert el.shape == (64,) and (np.diff(el) < 0).all()
+  assert 1.5 < el[0] < 2.5 and -25.0 < el[-1] < -24.0
+  assert 0.3 < -np.diff(el[:32]).mean() < 0.37 and 0.45 < -np.diff(el[32:]).mean() < 0.55
+  assert hdl64e.KittiSensor().columns == 2172
+  e, az, blocked = hdl64e.ray_table(2172)
+  assert az[0] > 0 and az[-1] < 0 and (np.diff(np.unwrap(az)) > 0).all()
+  steps = np.degrees(np.diff(np.unwrap(az)))
+  assert abs(np.median(steps) - 0.181) < 0.002 and abs(steps.min() - 0.0905) < 0.002
+  assert not blocked[:48].any() and blocked[63].mean() > 0.3
+
+
+def test_kitti_world_mount_speeds_and_stop_and_go():
+  from streammos_jax.synthetic import kitti_world
+  kinds = {}
+  for i, kind in enumerate(("residential", "city", "highway")):
+    w = kitti_world.build_kitti_world(np.random.default_rng([5, i]), 40, scene_kind=kind)
+    kinds[kind] = w
+    poses = w.ego_poses()
+    h = poses[:, 2, 3] - w.ground.height(poses[:, 0, 3], poses[:, 1, 3])
+    assert np.all((h > 1.68) & (h < 1.78)), h
+    assert 0.0 <= w.ego_speed.min() and w.ego_speed.max() <= 15.5
+    tr = w.track
+    assert set(np.unique(tr.sem).tolist()) <= {10, 13, 15, 18, 20, 30, 31, 32}
+    assert (tr.speed >= world.MOVING_SPEED).any()
+    if kind != "highway":
+      assert (tr.speed < world.MOVING_SPEED).any()          # standing or pausing things
+    dyn = w.dynamic_parts(10)
+    sem = np.concatenate([p.sem for p in dyn])
+    assert set(np.unique(sem).tolist()) <= KITTI_ALLOWED
+  tr = kinds["city"].track
+  peds = tr.sem == 30
+  assert peds.any() and ((tr.speed[:, peds] > 0.5) & (tr.speed[:, peds] < 2.0)).any()
+  vehicles = np.isin(tr.sem, (10, 13, 18, 20))
+  stop_and_go = vehicles & (tr.speed.min(0) < 0.5) & (tr.speed.max(0) > 2.0)
+  slow = vehicles & (tr.speed.max(0) > 0.5) & (tr.speed.max(0) < 3.5)
+  assert (stop_and_go | slow).sum() >= 1
+
+
+def test_kitti_layout_labels_and_order(kitti_root):
+  from streammos_jax.synthetic import realism_stats
+  for seq in ("12", "13"):
+    d = os.path.join(kitti_root, "sequences", seq)
+    assert kitti_io.list_scans(d) == [0, 1, 2]
+    poses = kitti_io.read_poses(d)
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-9)
+    moving = 0
+    for t in range(3):
+      pts, sem, inst = _frame(kitti_root, seq, t)
+      assert 0.7 * 64 * KITTI_COLUMNS < pts.shape[0] <= 64 * KITTI_COLUMNS
+      assert np.isfinite(pts).all()
+      rem = pts[:, 3]
+      assert (rem >= 0).all() and (rem <= 1).all()
+      np.testing.assert_allclose(rem, np.round(rem, 2), atol=1e-6)      # quantised like KITTI
+      assert 0.01 < (rem == 0).mean() < 0.2
+      r = np.linalg.norm(pts[:, :3], axis=1)
+      assert r.max() <= 80.5 and np.hypot(pts[:, 0], pts[:, 1]).min() >= 1.2
+      assert set(np.unique(sem).tolist()) <= KITTI_ALLOWED
+      things = np.isin(sem, [10, 11, 13, 18, 20, 30, 31, 32] + list(range(252, 260)))
+      assert (inst[things] > 0).all() and (inst[~things] == 0).all()
+      for c in ((40, 48, 50, 70, 80) if seq == "12" else (40, 49, 72, 70, 51)):
+        assert (sem == c).any(), (seq, c)
+      moving += (sem >= 251).sum()
+      # KITTI point order: 64 rings from the scan order, top ring first.
+      ring = realism_stats.rings_from_order(pts[:, :3])
+      el = np.degrees(np.arcsin(pts[:, 2] / r))
+      med = np.array([np.median(el[ring == k]) for k in range(64)])
+      assert (np.diff(med) < 0).mean() > 0.95 and med[0] > 1.0 and med[-1] < -22.0
+    frac = moving / (3 * pts.shape[0])
+    assert 0.001 < frac < 0.15, (seq, frac)
+
+
+def test_kitti_preset_generate_is_deterministic(tmp_path):
+  ds = simulate.DATASETS["kitti"]
+  splits = {s: sorted(q for q, (x, _) in ds.sequences.items() if x == s) for s in
+            ("train", "val", "test")}
+  assert splits == {"train": [f"{i}" for i in range(11, 20)], "val": ["20"], "test": ["21"]}
+  assert all(n == 50 for _, n in ds.sequences.values())
+  a, b = str(tmp_path / "a"), str(tmp_path / "b")
+  s1 = simulate.generate(a, "kitti", seed=0, frames=1, sequences=["21"], workers=1)
+  simulate.generate(b, "kitti", seed=0, frames=1, sequences=["21"], workers=1)
+  assert s1["sequences"]["21"]["scene"] == "residential"
+  assert s1["sensor"]["columns"] == 2172
+  for sub, ext in (("velodyne", "bin"), ("labels", "label")):
+    name = os.path.join("sequences", "21", sub, f"000000.{ext}")
+    assert filecmp.cmp(os.path.join(a, name), os.path.join(b, name), shallow=False)
+  pts, _, _ = _frame(a, "21", 0)
+  assert 100_000 < pts.shape[0] <= 64 * 2172
+
+
+def test_kitti_static_points_align_after_poses(kitti_root):
+  """Motion-compensated sweeps and the written poses agree: static vertical structure of frame
+  2 lies on that of frame 0 once moved by the poses, and a 2 deg / 0.3 m error breaks that."""
+  vertical = [50, 51, 52, 71, 80, 81]
+  for seq in ("12", "13"):
+    poses = kitti_io.read_poses(os.path.join(kitti_root, "sequences", seq))
+    a, sa, _ = _frame(kitti_root, seq, 2)
+    b, sb, _ = _frame(kitti_root, seq, 0)
+    rel = np.linalg.inv(poses[2]) @ poses[0]
+    va = (np.linalg.norm(a[:, :2], axis=1) < 25.0) & np.isin(sa, vertical)
+    vb = np.isin(sb, vertical)
+    assert va.sum() > 300, seq
+    bb = b[vb, :3] @ rel[:3, :3].T + rel[:3, 3]
+    d_ok = np.median(cKDTree(bb).query(a[va, :3])[0])
+    c, sn = np.cos(np.radians(2.0)), np.sin(np.radians(2.0))
+    wrong = np.array([[c, -sn, 0, 0], [sn, c, 0, 0.3], [0, 0, 1, 0], [0, 0, 0, 1.0]]) @ rel
+    bw = b[vb, :3] @ wrong[:3, :3].T + wrong[:3, 3]
+    d_bad = np.median(cKDTree(bw).query(a[va, :3])[0])
+    assert d_ok < 0.15 and d_bad > 2 * d_ok, (seq, d_ok, d_bad)

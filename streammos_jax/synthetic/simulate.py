@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from streammos_jax.data import kitti_io
+from streammos_jax.synthetic import kitti_sim
 from streammos_jax.synthetic import sensor as sensor_lib
 from streammos_jax.synthetic import world as world_lib
 
@@ -43,6 +44,9 @@ DATASETS = {
     # Sipailou-style: 5 train, 1 val, 2 test sequences.
     "livox": DatasetPreset("livox", {**_seqs(range(5), "train", 50), **_seqs([5], "val", 50),
                                      **_seqs([6, 7], "test", 50)}),
+    # KITTI's HDL-64E on KITTI-like scenes (kitti_sim.py); ids apart from the real 00-10.
+    "kitti": DatasetPreset("kitti", {**_seqs(range(11, 20), "train", 50),
+                                     **_seqs([20], "val", 50), **_seqs([21], "test", 50)}),
 }
 
 PRESETS = tuple(DATASETS)
@@ -116,6 +120,9 @@ def simulate_frame(w: world_lib.World, pose: np.ndarray, t: int, sp: sensor_lib.
 def write_sequence(out: str, seq: str, frames: int, sensor: str, seed: int,
                    pose_noise: float = 0.0, density: float = 1.0) -> dict:
   """Builds a world for (seed, seq), simulates `frames` frames and writes the sequence."""
+  if sensor == "kitti":
+    return kitti_sim.write_sequence(out, seq, frames, seed, pose_noise, density, drift=_drift,
+                                    calib=kitti_calib)
   sp = sensor_lib.PRESETS[sensor]
   seq_i = int(seq)
   rng = np.random.default_rng([seed, seq_i, 0])
@@ -181,7 +188,9 @@ def generate(out: str, preset: str = "small", seed: int = 0, frames: int | None 
         if verbose:
           print(f"sequence {s}: {jobs[s]} frames", flush=True)
   summary = {
-      "preset": preset, "sensor": dataclasses.asdict(sensor_lib.PRESETS[ds.sensor]),
+      "preset": preset, "sensor": dataclasses.asdict(sensor_lib.PRESETS[ds.sensor]
+                                                     if ds.sensor in sensor_lib.PRESETS
+                                                     else kitti_sim.SENSOR),
       "seed": seed, "pose_noise": pose_noise,
       "splits": {sp: sorted(s for s, (x, _) in seqs.items() if x == sp)
                  for sp in ("train", "val", "test")},

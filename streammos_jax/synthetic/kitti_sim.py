@@ -1,0 +1,77 @@
+"""Writes one `kitti` preset sequence (HDL-64E model on a KITTI-like scene).
+
+Scene kinds and ego behaviour per sequence id are fixed (`SCENE_OF`, `EGO_OF`) so that the
+splits mix residential, city and highway drives, cruising, stop-and-go and a standing ego;
+other ids draw both from the seed. Per sequence the simulator also
+draws the ray-drop rate (point density), the LiDAR mount (height, tilt) and a small pose
+jitter (per frame, N(0, 1.5 cm) in x, y, N(0, 0.5 cm) in z, N(0, 0.02 deg) in yaw) that is
+added to the written poses only, like the error of SuMa poses.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from streammos_jax.data import kitti_io
+from streammos_jax.synthetic import hdl64e, kitti_world
+
+SENSOR = hdl64e.KittiSensor()
+SCENE_OF = {"11": "residential", "12": "city", "13": "highway", "14": "residential",
+            "15": "city", "16": "residential", "17": "city", "18": "highway",
+            "19": "residential", "20": "city", "21": "residential"}
+EGO_OF = {"11": "cruise", "12": "stop_and_go", "13": "cruise", "14": "stop_and_go",
+          "15": "cruise", "16": "standing", "17": "stop_and_go", "18": "cruise",
+          "19": "cruise", "20": "stop_and_go", "21": "cruise"}
+
+
+def jitter(rng: np.random.Generator, n: int) -> np.ndarray:
+  """[n, 4, 4] small independent pose errors (frame 0 exact)."""
+  e = rng.normal(0.0, 1.0, (n, 4)) * np.array([0.015, 0.015, 0.005, np.deg2rad(0.02)])
+  e[0] = 0.0
+  out = np.tile(np.eye(4), (n, 1, 1))
+  c, s = np.cos(e[:, 3]), np.sin(e[:, 3])
+  out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1] = c, -s, s, c
+  out[:, :3, 3] = e[:, :3]
+  return out
+
+
+def write_sequence(out: str, seq: str, frames: int, seed: int, pose_noise: float = 0.0,
+                   density: float = 1.0, columns: int | None = None, drift=None,
+                   calib=None) -> dict:
+  """Builds a world for (seed, seq), simulates `frames` sweeps and writes the sequence.
+  `columns` reduces the azimuth resolution (tests); `drift(rng, n, sigma)` and `calib()` come
+  from `simulate` (pose drift and the KITTI-like Tr)."""
+  sp = SENSOR if columns is None else hdl64e.KittiSensor(columns=columns)
+  seq_i = int(seq)
+  rng = np.random.default_rng([seed, seq_i, 0, 64])
+  w = kitti_world.build_kitti_world(rng, frames, density=density, scene_kind=SCENE_OF.get(seq),
+                                    ego_mode=EGO_OF.get(seq))
+  base_drop = float(rng.uniform(0.003, 0.02))
+  poses_w = w.ego_poses()
+  rel = np.linalg.inv(poses_w[0]) @ poses_w
+  seq_dir = os.path.join(out, "sequences", seq)
+  stats = {"points": 0, "moving": 0, "vehicle_static": 0, "background": 0,
+           "scene": w.scene.kind}
+  for t in range(frames):
+    frng = np.random.default_rng([seed, seq_i, 1, t, 64])
+    pts, lab = hdl64e.simulate_frame(w, poses_w, t, sp, frng, base_drop)
+    kitti_io.write_scan(kitti_io.scan_path(seq_dir, t), pts)
+    kitti_io.write_labels(kitti_io.label_path(seq_dir, t), lab)
+    s = lab & 0xFFFF
+    stats["points"] += int(s.size)
+    stats["moving"] += int((s >= 251).sum())
+    stats["vehicle_static"] += int(np.isin(s, (10, 13, 18, 20)).sum())
+    stats["background"] += int(((s >= 40) & (s < 251)).sum())
+  rel = rel @ jitter(np.random.default_rng([seed, seq_i, 3]), frames)
+  if pose_noise > 0 and drift is not None:
+    rel = drift(np.random.default_rng([seed, seq_i, 2]), frames, pose_noise) @ rel
+  tr, p = calib()
+  kitti_io.write_poses(os.path.join(seq_dir, "poses.txt"), kitti_io.lidar_to_camera_poses(rel, tr))
+  kitti_io.write_calib(os.path.join(seq_dir, "calib.txt"), tr, p)
+  kitti_io.write_times(os.path.join(seq_dir, "times.txt"), np.arange(frames) * kitti_world.DT)
+  stats["frames"] = frames
+  stats["ego_speed_max"] = float(w.ego_speed.max())
+  stats["ego_speed_min"] = float(w.ego_speed.min())
+  stats["mount_height"] = float(w.mount[0])
+  return stats
