@@ -19,6 +19,9 @@ from streammos_jax.evaluation.metric import IoUAccumulator, precision_recall
 VARIANTS = ("raw", "V", "VI")
 
 
+IBV_COUNTS = ("raw", "voted")
+
+
 def refine(config, res, memory: voting.LongTermMemory, head2: bool) -> dict[str, np.ndarray]:
   """Raw, voxel-voted (V) and voxel+instance-voted (VI) labels of one frame; updates the memory."""
   e = config.eval
@@ -27,9 +30,15 @@ def refine(config, res, memory: voting.LongTermMemory, head2: bool) -> dict[str,
   out["V"] = voting.voxel_vote(res.xyz_Nx3, res.raw_N, mem_xyz, mem_labels, tuple(e.voxel_size),
                                tuple(config.grid.crop_min), tuple(config.grid.crop_max))
   if head2 and res.movable_N is not None:
+    # eval.ibv_counts: 'raw' [code] counts the current frame's raw labels in the boxes, 'voted'
+    # (ours) its V labels; either way the clusters start from the V labels.
+    counts = e.get("ibv_counts", "raw")
+    if counts not in IBV_COUNTS:
+      raise ValueError(f"eval.ibv_counts={counts!r}; expected one of {IBV_COUNTS}")
     out["VI"] = voting.instance_vote(res.xyz_Nx3, out["V"], res.movable_N, mem_xyz, mem_labels,
                                      eps=e.dbscan_eps, min_samples=e.dbscan_min_samples,
-                                     min_cluster_points=e.min_cluster_points, bottom_raise=e.box_bottom_raise)
+                                     min_cluster_points=e.min_cluster_points, bottom_raise=e.box_bottom_raise,
+                                     count_labels_N=res.raw_N if counts == "raw" else None)
   stored = res.raw_N if e.memory_stores == "raw" else out["VI" if "VI" in out else "V"]
   seen = res.raw_N > 0  # only points the network labelled enter the memory
   memory.push(res.xyz_Nx3[seen], stored[seen], res.pose_4x4)

@@ -1,0 +1,404 @@
+"""Where a frame's time goes: the network's parts, the data layer on the host, and voting.
+
+    python benchmarks/bench_breakdown.py                  # small (32k points) and paper (160k) configs
+    python benchmarks/bench_breakdown.py --only small     # or --only paper
+    python benchmarks/bench_breakdown.py --repeats 3 --profile-runs 2
+    python benchmarks/bench_breakdown.py --only small --micro   # + alternatives of the slow parts
+
+Per config (B = 1, head 2 on, one streamed frame):
+- network: the jitted eval step (evaluation.inference.make_eval_step, random init) on the window
+  the data layer builds for a frame (simulator `small` for the small config; a real KITTI scan of
+  ../shared/data/semantickitti-mini for the paper config when present, else the simulator's
+  `hdl64`), min over `--repeats`. Its parts come from an XLA profile of `--profile-runs` more
+  runs (jax.profiler): every executed HLO op is charged to a part by the Python call stack that
+  XLA keeps for it (HLO metadata stack frames): scatter_to_grid -> scatter (P2B / P2R),
+  gather_from_grid -> gather (B2P / R2P), TemporalFusion -> deformable attention, PointEncoder ->
+  point MLPs, ConvStage -> convolutions (MVE 1, MVE 2, layer 3), decoder / aux heads / resize /
+  PointHead -> decoder + heads, the rest (coordinates, softmax, copies) -> other. Part times are
+  the profile's op times scaled to the measured step; GFLOP are the multiply-adds of the part's
+  convolutions and dots (2 flops each, parsed from the optimised HLO; elementwise work not
+  counted), and XLA's own cost analysis of the whole step is printed for reference. A fusion is
+  charged to the part of its biggest dot / convolution (XLA:CPU fuses a point head's three Dense
+  layers with the softmax after it); metadata-less batched dots are bilinear_gather's einsum.
+- host: dataset.window (reading the scans, moving the past frames, cropping, point features,
+  padding), frame cache cleared, min over repeats.
+- voting: memory.get + voxel_vote + instance_vote with M = 8 memory frames (noisy-truth
+  predictions as in bench_voting.py), min over repeats.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import copy
+import glob
+import gzip
+import json
+import os
+import re
+import shutil
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from configs import small, streammos_v  # noqa: E402
+
+REAL = os.path.join(ROOT, "..", "shared", "data", "semantickitti-mini")
+PARTS = ("point MLPs (encoder)", "scatter (P2B / P2R)", "gather (B2P / R2P)", "convolutions (MVE, layer 3)",
+         "deformable attention", "decoder + heads", "other (coords, softmax, copies)")
+
+
+# ----------------------------------------------------------------------------- HLO parsing
+
+_INSTR = re.compile(r"^\s*(?:ROOT )?%(\S+) = (\([^=]*?\)|\S+) ([\w-]+)\((.*)$")
+_SHAPE = re.compile(r"^[a-z]+\d*\[([\d,]*)\]")
+
+
+def _dims(shape: str) -> list[int]:
+  m = _SHAPE.match(shape)
+  return [int(d) for d in m.group(1).split(",") if d] if m else []
+
+
+def _prod(xs) -> int:
+  out = 1
+  for x in xs:
+    out *= x
+  return out
+
+
+def parse_hlo(txt: str):
+  """({instruction: (computation, opcode, shape, rest, stack_frame_id)}, {computation: [names]},
+  stack-frame id -> list of function names, innermost first)."""
+  tables: dict[str, dict[int, str]] = {k: {} for k in ("FileNames", "FunctionNames", "FileLocations", "StackFrames")}
+  instrs, comps, section, comp = {}, collections.defaultdict(list), None, None
+  for line in txt.splitlines():
+    s = line.strip()
+    if s in tables:
+      section = s
+      continue
+    if section:
+      if s and s[0].isdigit():
+        k, v = s.split(" ", 1)
+        tables[section][int(k)] = v
+        continue
+      section = None
+    if s.endswith("{") and "(" in s and not s.startswith("%") or (s.startswith("%") and s.endswith("{") and " = " not in s):
+      comp = s.split()[1 if s.startswith("ENTRY") else 0].lstrip("%")
+      continue
+    m = _INSTR.match(line)
+    if m and comp:
+      name, shape, op, rest = m.groups()
+      sf = re.search(r"stack_frame_id=(\d+)", rest)
+      instrs[name] = (comp, op, shape, rest, int(sf.group(1)) if sf else 0)
+      comps[comp].append(name)
+  fn = {k: v.strip('"') for k, v in tables["FunctionNames"].items()}
+  loc = {k: int(re.search(r"function_name_id=(\d+)", v).group(1)) for k, v in tables["FileLocations"].items()}
+  frames = {k: (int(re.search(r"file_location_id=(\d+)", v).group(1)), int(re.search(r"parent_frame_id=(\d+)", v).group(1)))
+            for k, v in tables["StackFrames"].items()}
+
+  def chain(fid: int) -> list[str]:
+    out, seen = [], set()
+    while fid in frames and fid not in seen:   # parent ids count from 1 over 0-based frames
+      seen.add(fid)
+      l, parent = frames[fid]
+      out.append(fn.get(loc.get(l, 0), "?"))
+      fid = parent - 1
+    return out
+  return instrs, comps, chain
+
+
+def _flops(name: str, instrs, comps) -> float:
+  """2 x multiply-adds of a convolution / dot, or of those inside a fusion."""
+  comp, op, shape, rest, _ = instrs[name]
+  if op == "fusion":
+    called = re.search(r"calls=%([\w.-]+)", rest)
+    return sum(_flops(n, instrs, comps) for n in comps.get(called.group(1), [])) if called else 0.0
+  operands = re.findall(r"%([\w.-]+)", rest.split(")", 1)[0])
+  if op == "convolution" and len(operands) >= 2 and operands[1] in instrs:
+    kernel = _dims(instrs[operands[1]][2])
+    labels = re.search(r"dim_labels=\w+_(\w+)->", rest)
+    o = labels.group(1).index("o") if labels else len(kernel) - 1
+    return 2.0 * _prod(_dims(shape)) * _prod(k for i, k in enumerate(kernel) if i != o)
+  if op == "dot" and operands and operands[0] in instrs:
+    lhs = _dims(instrs[operands[0]][2])
+    contract = re.search(r"lhs_contracting_dims=\{([\d,]*)\}", rest)
+    k = _prod(lhs[int(i)] for i in contract.group(1).split(",") if i) if contract else 1
+    return 2.0 * _prod(_dims(shape)) * k
+  return 0.0
+
+
+def _op_name(rest: str) -> str:
+  m = re.search(r'op_name="([^"]*)"', rest)
+  return m.group(1) if m else ""
+
+
+def part_of(stack: list[str], op_name: str) -> str:
+  s = set(stack)
+  if "TemporalFusion.__call__" in s:
+    return "deformable attention"
+  if s & {"scatter_to_grid", "scatter_max"}:
+    return "scatter (P2B / P2R)"
+  if s & {"gather_from_grid", "bilinear_gather"}:
+    return "gather (B2P / R2P)"
+  if "PointEncoder.__call__" in s:
+    return "point MLPs (encoder)"
+  if "ConvStage.__call__" in s:
+    return "convolutions (MVE, layer 3)"
+  if s & {"PointHead.__call__", "resize_align_corners"} or re.search(r"/(decoder|aux_)", op_name):
+    return "decoder + heads"
+  return "other (coords, softmax, copies)"
+
+
+def profile_parts(step, args, runs: int) -> tuple[dict, dict, float]:
+  """({part: op seconds}, {part: flops}, XLA cost-analysis flops) of a jitted step."""
+  compiled = step.lower(*args).compile()
+  instrs, comps, chain = parse_hlo(compiled.as_text())
+  ca = compiled.cost_analysis()
+  ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+  tmp = tempfile.mkdtemp(prefix="bench_breakdown_")
+  try:
+    with jax.profiler.trace(tmp, create_perfetto_trace=True):
+      for _ in range(runs):
+        jax.block_until_ready(step(*args))
+    events = json.load(gzip.open(glob.glob(os.path.join(tmp, "**", "*.json.gz"), recursive=True)[0]))["traceEvents"]
+  finally:
+    shutil.rmtree(tmp, ignore_errors=True)
+
+  def part(name: str) -> str:
+    """A fusion goes to the part of its biggest convolution / dot (XLA:CPU fuses a point head's
+    three Dense layers with the softmax after it), else to the part of its root's stack."""
+    comp, op, shape, rest, sf = instrs[name]
+    if op == "fusion":
+      called = re.search(r"calls=%([\w.-]+)", rest)
+      inner = [(_flops(n, instrs, comps), n) for n in comps.get(called.group(1), [])] if called else []
+      inner = [x for x in inner if x[0] > 0]
+      if inner:
+        return part(max(inner)[1])
+    op_name = _op_name(rest)
+    if op == "dot" and not op_name and "lhs_batch_dims" in rest:
+      return "gather (B2P / R2P)"   # bilinear_gather's per-point einsum reaches XLA without metadata
+    return part_of(chain(sf), op_name)
+
+  secs, flops, per_op = collections.Counter(), collections.Counter(), collections.Counter()
+  for e in events:
+    name = e.get("name", "")
+    if e.get("ph") == "X" and name in instrs:
+      secs[part(name)] += e.get("dur", 0) * 1e-6 / runs
+      per_op[name] += e.get("dur", 0) * 1e-6 / runs
+  for name in per_op:
+    flops[part(name)] += _flops(name, instrs, comps)
+  if os.environ.get("BREAKDOWN_TOP"):   # debugging aid: the slowest ops with their part and stack
+    for name, t in per_op.most_common(int(os.environ["BREAKDOWN_TOP"])):
+      comp, op, shape, rest, sf = instrs[name]
+      op_name = _op_name(rest)
+      print(f"  {1e3 * t:8.2f} ms {name} {shape[:40]} [{part(name)}] {op_name[-60:]} <- "
+            f"{' < '.join(chain(sf)[:4])}")
+  return dict(secs), dict(flops), float(ca.get("flops", float("nan")))
+
+
+# ----------------------------------------------------------------------------- the frame
+
+def _frames_source(cfg_name: str, tmp: str):
+  """(root, seq, voting blobs) of the frames: simulator small, real KITTI 07 or simulator hdl64."""
+  from streammos_jax.synthetic.simulate import generate
+  if cfg_name == "paper" and os.path.isdir(os.path.join(REAL, "sequences", "07")):
+    return REAL, "07", 0, "real KITTI 07 (mini), frame 8"
+  preset = "small" if cfg_name == "small" else "hdl64"
+  root = os.path.join(tmp, preset)
+  generate(root, preset=preset, seed=0, frames=10, sequences=["04"], workers=1)
+  return root, "04", 3, f"simulator {preset}, sequence 04 frame 8"
+
+
+def _min_time(fn, repeats: int) -> float:
+  ts = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    fn()
+    ts.append(time.perf_counter() - t0)
+  return min(ts)
+
+
+def breakdown(cfg_name: str, repeats: int, profile_runs: int, tmp: str) -> dict:
+  import bench_voting as bv
+  from streammos_jax.data.dataset import SemanticKittiSequences
+  from streammos_jax.evaluation import voting
+  from streammos_jax.evaluation.inference import _flip_window, make_eval_step
+  from streammos_jax.model import streammos as model
+  cfg = small.get_config() if cfg_name == "small" else streammos_v.get_config()
+  cfg.model.head2 = True
+  root, seq, blobs, what = _frames_source(cfg_name, tmp)
+  ds = SemanticKittiSequences(root, [seq], cfg)
+
+  def window():
+    ds._cache.clear()
+    return ds.window(seq, 8, mode="eval")
+  host_s = _min_time(window, repeats)
+  w = window()
+  win = _flip_window(w, cfg, False)
+  v = jax.jit(lambda r: model.init_variables(cfg, r, win))(jax.random.PRNGKey(0))
+  variables = {"params": v["params"], "batch_stats": v.get("batch_stats", {})}
+  memory = model.initial_memory(variables["params"], cfg, 1)
+  step = make_eval_step(cfg)
+  args = (variables, memory, win)
+  t0 = time.perf_counter()
+  jax.block_until_ready(step(*args))
+  compile_s = time.perf_counter() - t0
+  net_s = _min_time(lambda: jax.block_until_ready(step(*args)), repeats)
+  secs, flops, xla_flops = profile_parts(step, args, profile_runs)
+  # Voting on the same frame, M = 8 (noisy-truth predictions of frames 0-8).
+  frames = bv._frames(root, seq, 9, cfg, blobs)
+  mem = voting.LongTermMemory(cfg.eval.memory_frames)
+  for f in frames[:8]:
+    bv._refine(voting, mem, f, cfg, instance=False)
+  copies = [copy.deepcopy(mem) for _ in range(repeats)]
+  vote_s = _min_time(lambda: bv._refine(voting, copies.pop(), frames[8], cfg, True), repeats)
+  return {"config": cfg_name, "what": what, "points": int(np.asarray(w["valid_FxP"]).shape[-1]),
+          "scan_points": int(w["num_points"]), "net_s": net_s, "compile_s": compile_s, "host_s": host_s,
+          "vote_s": vote_s, "secs": secs, "flops": flops, "xla_flops": xla_flops}
+
+
+def report(r: dict) -> None:
+  total_op = sum(r["secs"].values()) or float("nan")
+  scale = r["net_s"] / total_op
+  frame = r["net_s"] + r["host_s"] + r["vote_s"]
+  print(f"\n{r['config']} config: {r['what']}, scan {r['scan_points']} points, window padded to "
+        f"{r['points']} per frame; network step {1e3 * r['net_s']:.0f} ms (min; first call, compile or "
+        f"cache load, {r['compile_s']:.0f} s), profiled op time {1e3 * total_op:.0f} ms; XLA cost analysis "
+        f"{r['xla_flops'] / 1e9:.1f} GFLOP")
+  print(f"| {'part':34s} | {'ms':>8s} | {'% frame':>7s} | {'GFLOP':>7s} | {'GFLOP/s':>7s} |")
+  print(f"|{'-' * 36}|{'-' * 10}|{'-' * 9}|{'-' * 9}|{'-' * 9}|")
+  for part in PARTS:
+    s = r["secs"].get(part, 0.0) * scale
+    fl = r["flops"].get(part, 0.0)
+    rate = f"{fl / s / 1e9:7.1f}" if s > 0 and fl > 0 else f"{'-':>7s}"
+    print(f"| {part:34s} | {1e3 * s:8.1f} | {100 * s / frame:6.1f}% | {fl / 1e9:7.2f} | {rate} |")
+  print(f"| {'network, total':34s} | {1e3 * r['net_s']:8.1f} | {100 * r['net_s'] / frame:6.1f}% | "
+        f"{sum(r['flops'].values()) / 1e9:7.2f} | {sum(r['flops'].values()) / r['net_s'] / 1e9:7.1f} |")
+  print(f"| {'host: data layer (dataset.window)':34s} | {1e3 * r['host_s']:8.1f} | {100 * r['host_s'] / frame:6.1f}% | "
+        f"{'-':>7s} | {'-':>7s} |")
+  print(f"| {'voting (get + VBV + IBV, M = 8)':34s} | {1e3 * r['vote_s']:8.1f} | {100 * r['vote_s'] / frame:6.1f}% | "
+        f"{'-':>7s} | {'-':>7s} |")
+  print(f"| {'frame':34s} | {1e3 * frame:8.1f} | {100.0:6.1f}% | {'':>7s} | {'':>7s} |")
+
+
+def main() -> None:
+  ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  ap.add_argument("--only", choices=["small", "paper"], default=None)
+  ap.add_argument("--repeats", type=int, default=2)
+  ap.add_argument("--profile-runs", type=int, default=1)
+  ap.add_argument("--micro", action="store_true", help="also time the alternatives of docs/SPEED.md")
+  a = ap.parse_args()
+  from streammos_jax import cli
+  cli.enable_compilation_cache()   # a rerun loads the compiled steps
+  print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPUs, load average "
+        f"{os.getloadavg()[0]:.1f}")
+  tmp = tempfile.mkdtemp(prefix="bench_breakdown_data_")
+  try:
+    for name in ("small", "paper"):
+      if a.only in (None, name):
+        report(breakdown(name, a.repeats, a.profile_runs, tmp))
+    if a.micro:
+      for n in ((32768,) if a.only == "small" else (160000,) if a.only == "paper" else (32768, 160000)):
+        micro(n)
+  finally:
+    shutil.rmtree(tmp, ignore_errors=True)
+  print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
+
+
+
+# ----------------------------------------------------------------------------- micro-benchmarks
+
+def _jit_ms(fn, *args, repeats: int = 7) -> float:
+  f = jax.jit(fn)
+  jax.block_until_ready(f(*args))
+  return 1e3 * _min_time(lambda: jax.block_until_ready(f(*args)), repeats)
+
+
+def micro(points: int) -> None:
+  """Alternatives to the slowest formulations found by the profile (prototypes, not model code)."""
+  import jax.numpy as jnp
+  from streammos_jax.model import projections as pj
+  rng = np.random.default_rng(0)
+  print(f"\nmicro-benchmarks, {points} points (ms, min of 7):")
+  x = jnp.asarray(rng.normal(size=(1, points, 3)), jnp.float32)
+
+  def softmax3(z):   # explicit 3-class softmax, no reduction over a length-3 axis
+    m = jnp.maximum(jnp.maximum(z[..., 0], z[..., 1]), z[..., 2])[..., None]
+    e = jnp.exp(z - m)
+    return e / (e[..., 0] + e[..., 1] + e[..., 2])[..., None]
+  a = _jit_ms(lambda z: jax.nn.softmax(z, axis=-1).mean(axis=0), x)
+  b = _jit_ms(lambda z: softmax3(z).mean(axis=0), x)
+  c = _jit_ms(lambda z: softmax3(z)[0], x)
+  d = float(jnp.max(jnp.abs(jax.nn.softmax(x, axis=-1).mean(axis=0) - softmax3(x)[0])))
+  print(f"  eval-step output softmax [1, P, 3]: jax.nn.softmax(.).mean(0) {a:.2f}; explicit 3-class "
+        f"softmax .mean(0) {b:.2f}; explicit, [0] for B = 1 {c:.2f} (max abs diff {d:.1e})")
+  for h, w, ch in ((256, 256, 32), (32, 1024, 32), (128, 128, 64)):
+    g = jnp.asarray(rng.normal(size=(1, h, w, ch)), jnp.float32)
+    co = jnp.asarray(np.stack([rng.uniform(0, h, points), rng.uniform(0, w, points)], -1)[None], jnp.float32)
+
+    def weighted(grid, coords):   # the 4 taps weighted by a broadcast multiply and a sum over taps
+      def one(gr, cc):
+        idx, wts = pj.bilinear_corners(cc, h, w, True)
+        taps = jnp.take(gr.reshape(h * w, ch), idx, axis=0, mode="clip")
+        return (taps * wts[..., None]).sum(axis=-2)
+      return jax.vmap(one)(grid, coords)
+    a = _jit_ms(lambda gr, cc: pj.gather_from_grid(gr, cc, True), g, co)
+    b = _jit_ms(weighted, g, co)
+    d = float(jnp.max(jnp.abs(pj.gather_from_grid(g, co, True) - weighted(g, co))))
+    print(f"  B2P/R2P gather, grid {h}x{w}x{ch}: take + einsum (current) {a:.2f}; take + multiply + "
+          f"sum {b:.2f} (max abs diff {d:.1e})")
+  for cells, ch in ((3 * 512 * 512, 64), (32 * 1024, 32), (256 * 256, 64)):
+    f = jnp.asarray(rng.normal(size=(points, ch)), jnp.float32)
+    seg = jnp.asarray(rng.integers(0, cells, points), jnp.int32)
+    ok = jnp.ones(points, bool)
+
+    def sorted_max(feats, cell, valid):   # sort by cell first, then a sorted segment_max
+      o = jnp.argsort(cell)
+      out = jax.ops.segment_max(feats[o], cell[o], num_segments=cells, indices_are_sorted=True)
+      return jnp.where(jnp.isneginf(out), 0.0, out)
+    a = _jit_ms(lambda fe, ce, va: pj.scatter_max(fe, ce, va, cells), f, seg, ok)
+    b = _jit_ms(sorted_max, f, seg, ok)
+    print(f"  P2B/P2R scatter into {cells} cells x {ch}: segment_max (current) {a:.2f}; argsort + "
+          f"sorted segment_max {b:.2f}")
+  # The first P2B: three frames' point features (>= 0: the point encoder ends with a ReLU) into
+  # S x S maps, then the transpose to [B, S, S, F * C] that the model does.
+  size, nf, c0 = (128, 3, 32) if points <= 40000 else (512, 3, 64)
+  pe = jnp.asarray(np.maximum(rng.normal(size=(nf, points, c0)), 0), jnp.float32)
+  crd = jnp.asarray(rng.uniform(0, size, (nf, points, 2)), jnp.float32)
+  val = jnp.asarray(rng.random((nf, points)) < 0.9)
+
+  def p2b_model(f, c, v):
+    maps = pj.scatter_to_grid(f, c, v, size, size, "trunc")
+    return jnp.transpose(maps.reshape(1, nf, size, size, c0), (0, 2, 3, 1, 4)).reshape(1, size, size, nf * c0)
+
+  def p2b_direct(f, c, v):   # segment (cell, frame): no transpose; zero start (features >= 0)
+    cell = pj.cell_index(c, v, size, size, "trunc")                       # [F, P]
+    seg = jnp.where(cell >= 0, cell * nf + jnp.arange(nf)[:, None], size * size * nf)
+    out = jnp.zeros((size * size * nf, c0), f.dtype).at[seg.reshape(-1)].max(f.reshape(-1, c0), mode="drop")
+    return out.reshape(1, size, size, nf * c0)
+  a = _jit_ms(p2b_model, pe, crd, val)
+  b = _jit_ms(p2b_direct, pe, crd, val)
+  d = float(jnp.max(jnp.abs(p2b_model(pe, crd, val) - p2b_direct(pe, crd, val))))
+  print(f"  first P2B, {nf} frames into {size}x{size}x{c0}: scatter_to_grid + transpose (current) {a:.2f}; "
+        f"(cell, frame) segments, zero start, no transpose {b:.2f} (max abs diff {d:.1e})")
+  # DownSample's 1x1 convolution at the MVE 1 input resolution, as a convolution and as a dot.
+  xin = jnp.asarray(rng.normal(size=(1, size, size, nf * c0)), jnp.float32)
+  k1 = jnp.asarray(rng.normal(size=(1, 1, nf * c0, 32)), jnp.float32)
+  conv = lambda x_, k_: jax.lax.conv_general_dilated(x_, k_, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  a = _jit_ms(conv, xin, k1)
+  b = _jit_ms(lambda x_, k_: (x_.reshape(-1, nf * c0) @ k_[0, 0]).reshape(1, size, size, 32), xin, k1)
+  print(f"  1x1 convolution {size}x{size}x{nf * c0} -> 32: lax.conv {a:.2f}; reshape + dot {b:.2f}")
+  for k in (7, 8):
+    xs = jnp.asarray(rng.normal(size=(3 * points, k)), jnp.float32)
+    wm = jnp.asarray(rng.normal(size=(k, 64)), jnp.float32)
+    print(f"  point encoder first Dense [{3 * points}, {k}] @ [{k}, 64]: {_jit_ms(lambda p, q: p @ q, xs, wm):.2f}")
+
+
+if __name__ == "__main__":
+  main()
