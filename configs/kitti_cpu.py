@@ -4,42 +4,35 @@
     python train.py --stage 2 --config configs/kitti_cpu.py --workdir ckpt_kitti
     python -m streammos_jax.evaluation.real_table --checkpoint ckpt_kitti          # the real-data table
 
-Deltas from configs/streammos_v.py (the authors' switches stay on, except test-time augmentation,
-which costs 4x here): the paper's 100 m crop and HDL-64E range view (64 x 2048, +3 to -25 deg)
-so that real 124k-point scans go in whole, a 256 x 256 BEV grid (0.39 m cells, memory 32 x 32
-tokens) and the small config's channel widths to fit the CPU; training resamples 20,000 points
-per frame. Data: the simulator's `kitti` preset (train 11-19, val 20, test 21, 50 frames each;
+Deltas from configs/small.py (whose network, batch and schedule it keeps; the authors' switches
+stay on, except test-time augmentation, which costs 4x here): the paper's 100 m crop and HDL-64E
+range view (64 x 2048, +3 to -25 deg) so that real 124k-point scans go in whole, a 256 x 256 BEV
+grid (0.39 m cells, memory 32 x 32 tokens); training resamples 20,000 points per frame; the
+smallest eval bucket stays 32,768 (a real scan, ~120k points in the crop, pads to 131,072). Data: the simulator's `kitti` preset (train 11-19, val 20, test 21, 50 frames each;
 streammos_jax/synthetic/kitti_sim.py), generated on first use. Real scans are never used to train,
 tune or select: the real-data table is a measurement (docs/RESULTS.md).
 """
-from configs import streammos_v
+from configs import small, streammos_v
 
 
 def get_config():
-  c = streammos_v.get_config()
+  c = small.get_config()              # the small network and budgets ...
+  paper = streammos_v.get_config()
   c.name = "kitti_cpu"
+  c.grid = paper.grid                 # ... on the paper's crop and HDL-64E range view
   c.grid.bev_size = 256
+  c.sensor = paper.sensor
   c.data.root = "data/kitti_synthetic"
   c.data.synthetic_preset = "kitti"
   c.data.train_sequences = tuple(f"{i:02d}" for i in range(11, 20))
   c.data.val_sequences = ("20",)
   c.data.test_sequences = ("21",)
   c.data.points_per_frame = 20_000
-  c.data.eval_points = 32_768          # smallest bucket; a real scan (~120k in the crop) pads to 131,072
-  c.data.num_workers = 2
   c.data.augment.copy_paste_max = 8
-  c.model.point_channels = 32
-  c.model.widths = (16, 32, 64)
-  c.model.ffn = 128
-  c.model.decoder = (64, 32)
-  c.model.head_hidden = (48, 32)
-  c.train.batch_size = 4
   c.train.epochs = 2
   c.train.decay_every_epochs = 1.5
   c.train.checkpoint_every = 50
   c.stage2.epochs = 1
-  c.stage2.batch_size = 4
   c.stage2.decay_every_epochs = 1.0
-  c.eval.tta = False                   # 4 flips cost 4x on this CPU (the paper config has them on)
-  c.eval.voxel_size = (100.0 / 512, 100.0 / 512, 0.2)   # the paper's voting voxels
+  c.eval.voxel_size = paper.eval.voxel_size   # the paper's voting voxels (0.195 x 0.195 x 0.2 m)
   return c
