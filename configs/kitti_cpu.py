@@ -11,6 +11,10 @@ grid (0.39 m cells, memory 32 x 32 tokens); training resamples 20,000 points per
 smallest eval bucket stays 32,768 (a real scan, ~120k points in the crop, pads to 131,072). Data: the simulator's `kitti` preset (train 11-19, val 20, test 21, 50 frames each;
 streammos_jax/synthetic/kitti_sim.py), generated on first use. Real scans are never used to train,
 tune or select: the real-data table is a measurement (docs/RESULTS.md).
+
+Measured so far: a stage-1 step (B = 4, T = 3, 20k points) takes 13.3 s on this CPU with nothing
+else running (`--config.train.max_steps=5`, steps 2-5), so one epoch (9 x 48 runs / 4 = 108 steps)
+is about 24 min. The full two-stage run and its real-data result are not measured yet.
 """
 from configs import small, streammos_v
 
@@ -29,8 +33,8 @@ def get_config():
   c.data.test_sequences = ("21",)
   c.data.points_per_frame = 20_000
   c.data.augment.copy_paste_max = 8
-  c.train.epochs = 2
-  c.train.decay_every_epochs = 1.5
+  c.train.epochs = 1                   # 108 steps of 13.3 s (measured) = 24 min, within 30 with validation
+  c.train.decay_every_epochs = 0.75
   c.train.checkpoint_every = 50
   c.stage2.epochs = 1
   c.stage2.decay_every_epochs = 1.0
