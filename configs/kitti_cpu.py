@@ -14,7 +14,11 @@ tune or select: the real-data table is a measurement (docs/RESULTS.md).
 
 Measured so far: a stage-1 step (B = 4, T = 3, 20k points) takes 13.3 s on this CPU with nothing
 else running (`--config.train.max_steps=5`, steps 2-5), so one epoch (9 x 48 runs / 4 = 108 steps)
-is about 24 min. The full two-stage run and its real-data result are not measured yet.
+is about 24 min. On the real mini sequence 07 (10 scans, padded to 131,072 points) the 5-step
+checkpoint took network 783 ms + voting 82 ms per frame (medians; whole frame 434 ms, the host
+voting overlapping the next network step): `python evaluate.py --checkpoint W --data-root
+../shared/data/semantickitti-mini --sequences 07`. The full two-stage run and its real-data result
+are not measured yet.
 """
 from configs import small, streammos_v
 
