@@ -3,7 +3,8 @@
     python benchmarks/bench_breakdown.py                  # small (32k points) and paper (160k) configs
     python benchmarks/bench_breakdown.py --only small     # or --only paper
     python benchmarks/bench_breakdown.py --repeats 3 --profile-runs 2
-    python benchmarks/bench_breakdown.py --only small --micro   # + alternatives of the slow parts
+    python benchmarks/bench_breakdown.py --only small --micro   # + the micro-benchmarks of docs/SPEED.md
+    python benchmarks/bench_breakdown.py --cpu-library xla_default   # XLA:CPU's own library choice
 
 Per config (B = 1, head 2 on, one streamed frame):
 - network: the jitted eval step (evaluation.inference.make_eval_step, random init) on the window
@@ -21,7 +22,8 @@ Per config (B = 1, head 2 on, one streamed frame):
   charged to the part of its biggest dot / convolution (XLA:CPU fuses a point head's three Dense
   layers with the softmax after it); metadata-less batched dots are bilinear_gather's einsum.
 - host: dataset.window (reading the scans, moving the past frames, cropping, point features,
-  padding), frame cache cleared, min over repeats.
+  padding), frame cache cleared, min over repeats; and the same window as a stream meets it
+  (frames 6 and 7 already read for the previous window: one scan read).
 - voting: memory.get + voxel_vote + instance_vote with M = 8 memory frames (noisy-truth
   predictions as in bench_voting.py), min over repeats.
 """
@@ -142,7 +144,7 @@ def part_of(stack: list[str], op_name: str) -> str:
   s = set(stack)
   if "TemporalFusion.__call__" in s:
     return "deformable attention"
-  if s & {"scatter_to_grid", "scatter_max"}:
+  if s & {"scatter_to_grid", "scatter_max", "scatter_frames_to_grid"}:
     return "scatter (P2B / P2R)"
   if s & {"gather_from_grid", "bilinear_gather"}:
     return "gather (B2P / R2P)"
@@ -224,7 +226,7 @@ def _min_time(fn, repeats: int) -> float:
   return min(ts)
 
 
-def breakdown(cfg_name: str, repeats: int, profile_runs: int, tmp: str) -> dict:
+def breakdown(cfg_name: str, repeats: int, profile_runs: int, tmp: str, cpu_library: str = "eigen") -> dict:
   import bench_voting as bv
   from streammos_jax.data.dataset import SemanticKittiSequences
   from streammos_jax.evaluation import voting
@@ -232,13 +234,22 @@ def breakdown(cfg_name: str, repeats: int, profile_runs: int, tmp: str) -> dict:
   from streammos_jax.model import streammos as model
   cfg = small.get_config() if cfg_name == "small" else streammos_v.get_config()
   cfg.model.head2 = True
+  cfg.cpu_library = cpu_library
   root, seq, blobs, what = _frames_source(cfg_name, tmp)
   ds = SemanticKittiSequences(root, [seq], cfg)
 
   def window():
     ds._cache.clear()
     return ds.window(seq, 8, mode="eval")
+
+  def streamed_window():   # as in a stream: frames 6 and 7 are in the frame cache already
+    ds._cache.clear()
+    ds.window(seq, 7, mode="eval")
+    t0 = time.perf_counter()
+    ds.window(seq, 8, mode="eval")
+    return time.perf_counter() - t0
   host_s = _min_time(window, repeats)
+  host_stream_s = min(streamed_window() for _ in range(repeats))
   w = window()
   win = _flip_window(w, cfg, False)
   v = jax.jit(lambda r: model.init_variables(cfg, r, win))(jax.random.PRNGKey(0))
@@ -260,15 +271,20 @@ def breakdown(cfg_name: str, repeats: int, profile_runs: int, tmp: str) -> dict:
   vote_s = _min_time(lambda: bv._refine(voting, copies.pop(), frames[8], cfg, True), repeats)
   return {"config": cfg_name, "what": what, "points": int(np.asarray(w["valid_FxP"]).shape[-1]),
           "scan_points": int(w["num_points"]), "net_s": net_s, "compile_s": compile_s, "host_s": host_s,
+          "host_stream_s": host_stream_s, "cpu_library": cpu_library,
           "vote_s": vote_s, "secs": secs, "flops": flops, "xla_flops": xla_flops}
 
 
 def report(r: dict) -> None:
   total_op = sum(r["secs"].values()) or float("nan")
-  scale = r["net_s"] / total_op
+  # Threads overlap (op time > step: scale down to the step). With XLA:CPU's Eigen kernels
+  # (cpu_library 'eigen') convolutions and dots finish on Eigen's pool after their traced thunk
+  # returns, so op time < step: the rest is shown as its own row, not spread over the parts.
+  scale = min(1.0, r["net_s"] / total_op)
+  unattributed = max(0.0, r["net_s"] - total_op)
   frame = r["net_s"] + r["host_s"] + r["vote_s"]
   print(f"\n{r['config']} config: {r['what']}, scan {r['scan_points']} points, window padded to "
-        f"{r['points']} per frame; network step {1e3 * r['net_s']:.0f} ms (min; first call, compile or "
+        f"{r['points']} per frame; cpu_library {r['cpu_library']}; network step {1e3 * r['net_s']:.0f} ms (min; first call, compile or "
         f"cache load, {r['compile_s']:.0f} s), profiled op time {1e3 * total_op:.0f} ms; XLA cost analysis "
         f"{r['xla_flops'] / 1e9:.1f} GFLOP")
   print(f"| {'part':34s} | {'ms':>8s} | {'% frame':>7s} | {'GFLOP':>7s} | {'GFLOP/s':>7s} |")
@@ -276,12 +292,17 @@ def report(r: dict) -> None:
   for part in PARTS:
     s = r["secs"].get(part, 0.0) * scale
     fl = r["flops"].get(part, 0.0)
-    rate = f"{fl / s / 1e9:7.1f}" if s > 0 and fl > 0 else f"{'-':>7s}"
+    rate = f"{fl / s / 1e9:7.1f}" if s > 0 and fl > 0 and not unattributed else f"{'-':>7s}"
     print(f"| {part:34s} | {1e3 * s:8.1f} | {100 * s / frame:6.1f}% | {fl / 1e9:7.2f} | {rate} |")
+  if unattributed > 0:
+    print(f"| {'not in the trace (Eigen conv / dot)':34s} | {1e3 * unattributed:8.1f} | "
+          f"{100 * unattributed / frame:6.1f}% | {'-':>7s} | {'-':>7s} |")
   print(f"| {'network, total':34s} | {1e3 * r['net_s']:8.1f} | {100 * r['net_s'] / frame:6.1f}% | "
         f"{sum(r['flops'].values()) / 1e9:7.2f} | {sum(r['flops'].values()) / r['net_s'] / 1e9:7.1f} |")
   print(f"| {'host: data layer (dataset.window)':34s} | {1e3 * r['host_s']:8.1f} | {100 * r['host_s'] / frame:6.1f}% | "
         f"{'-':>7s} | {'-':>7s} |")
+  print(f"| {'  (same, frames 6-7 cached: stream)':34s} | {1e3 * r['host_stream_s']:8.1f} | "
+        f"{'':>7s} | {'-':>7s} | {'-':>7s} |")
   print(f"| {'voting (get + VBV + IBV, M = 8)':34s} | {1e3 * r['vote_s']:8.1f} | {100 * r['vote_s'] / frame:6.1f}% | "
         f"{'-':>7s} | {'-':>7s} |")
   print(f"| {'frame':34s} | {1e3 * frame:8.1f} | {100.0:6.1f}% | {'':>7s} | {'':>7s} |")
@@ -292,7 +313,8 @@ def main() -> None:
   ap.add_argument("--only", choices=["small", "paper"], default=None)
   ap.add_argument("--repeats", type=int, default=2)
   ap.add_argument("--profile-runs", type=int, default=1)
-  ap.add_argument("--micro", action="store_true", help="also time the alternatives of docs/SPEED.md")
+  ap.add_argument("--cpu-library", default="eigen", help="config.cpu_library (xla_options.py)")
+  ap.add_argument("--micro", action="store_true", help="also the micro-benchmarks of docs/SPEED.md")
   a = ap.parse_args()
   from streammos_jax import cli
   cli.enable_compilation_cache()   # a rerun loads the compiled steps
@@ -302,10 +324,10 @@ def main() -> None:
   try:
     for name in ("small", "paper"):
       if a.only in (None, name):
-        report(breakdown(name, a.repeats, a.profile_runs, tmp))
+        report(breakdown(name, a.repeats, a.profile_runs, tmp, a.cpu_library))
     if a.micro:
-      for n in ((32768,) if a.only == "small" else (160000,) if a.only == "paper" else (32768, 160000)):
-        micro(n)
+      for i, n in enumerate((32768,) if a.only == "small" else (160000,) if a.only == "paper" else (32768, 160000)):
+        micro(n, convs=i == 0)
   finally:
     shutil.rmtree(tmp, ignore_errors=True)
   print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
@@ -314,90 +336,81 @@ def main() -> None:
 
 # ----------------------------------------------------------------------------- micro-benchmarks
 
-def _jit_ms(fn, *args, repeats: int = 7) -> float:
-  f = jax.jit(fn)
+def _jit_ms(fn, *args, repeats: int = 7, library: str = "eigen") -> float:
+  from streammos_jax.xla_options import compiler_options
+  f = jax.jit(fn, compiler_options=compiler_options(library=library))
   jax.block_until_ready(f(*args))
   return 1e3 * _min_time(lambda: jax.block_until_ready(f(*args)), repeats)
 
 
-def micro(points: int) -> None:
-  """Alternatives to the slowest formulations found by the profile (prototypes, not model code)."""
+def _conv(x, k, s: int = 1):
+  ph, pw = k.shape[0] // 2, k.shape[1] // 2
+  return jax.lax.conv_general_dilated(x, k, (s, s), ((ph, ph), (pw, pw)),
+                                      dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def _dw_taps(x, k, g):
+  """Weight gradient of a stride-1 convolution as one dot per kernel tap (a tried alternative)."""
+  kh, kw, ci, co = k.shape
+  n, h, w, _ = g.shape
+  xp = jax.numpy.pad(x, ((0, 0), (kh // 2, kh // 2), (kw // 2, kw // 2), (0, 0)))
+  taps = [jax.lax.dot_general(xp[:, i:i + h, j:j + w].reshape(-1, ci), g.reshape(-1, co),
+                              (((0,), (0,)), ((), ()))) for i in range(kh) for j in range(kw)]
+  return jax.numpy.stack(taps).reshape(kh, kw, ci, co)
+
+
+def micro(points: int, convs: bool = True) -> None:
+  """The measurements behind the issue-13 changes (docs/SPEED.md), before and after formulations."""
   import jax.numpy as jnp
   from streammos_jax.model import projections as pj
   rng = np.random.default_rng(0)
-  print(f"\nmicro-benchmarks, {points} points (ms, min of 7):")
-  x = jnp.asarray(rng.normal(size=(1, points, 3)), jnp.float32)
+  print(f"\nmicro-benchmarks (ms, min of 7; 'xla_default' / 'eigen' = config.cpu_library):")
+  shapes = ((4, 128, 32, 32, 3), (4, 64, 64, 64, 3), (1, 256, 320, 64, 3), (1, 512, 192, 32, 1))
+  for b, hw, ci, co, ks in shapes if convs else ():
+    x = jnp.asarray(rng.normal(size=(b, hw, hw, ci)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(ks, ks, ci, co)) / np.sqrt(ks * ks * ci), jnp.float32)
+    g = jnp.asarray(rng.normal(size=(b, hw, hw, co)), jnp.float32)
+    gf = 2 * b * hw * hw * ks * ks * ci * co / 1e9
+    dw = lambda x_, k_, g_: jax.vjp(lambda kk: _conv(x_, kk), k_)[1](g_)[0]
+    dx = lambda x_, k_, g_: jax.vjp(lambda xx: _conv(xx, k_), x_)[1](g_)[0]
+    row = []
+    for lib in ("xla_default", "eigen"):
+      t = [_jit_ms(_conv, x, k, library=lib), _jit_ms(dw, x, k, g, library=lib),
+           _jit_ms(dx, x, k, g, library=lib)]
+      row.append(f"{lib}: fwd {t[0]:.1f} ({gf / t[0] * 1e3:.0f} GF/s), dW {t[1]:.1f} "
+                 f"({gf / t[1] * 1e3:.0f}), dX {t[2]:.1f} ({gf / t[2] * 1e3:.0f})")
+    extra = ""
+    if ks == 3 and b == 4:
+      extra = f"; dW as 9 per-tap dots (eigen) {_jit_ms(_dw_taps, x, k, g):.1f}"
+    print(f"  conv {ks}x{ks} B{b} {hw}^2 x {ci} -> {co}: " + " | ".join(row) + extra)
+  for h, w, ch in ((64, 64, 32), (128, 128, 32), (256, 256, 32), (32, 1024, 32)):
+    gr = jnp.asarray(rng.normal(size=(1, h, w, ch)), jnp.float32)
+    co = jnp.asarray(np.stack([rng.uniform(-1, h + 1, points), rng.uniform(-1, w + 1, points)], -1)[None],
+                     jnp.float32)
 
-  def softmax3(z):   # explicit 3-class softmax, no reduction over a length-3 axis
-    m = jnp.maximum(jnp.maximum(z[..., 0], z[..., 1]), z[..., 2])[..., None]
-    e = jnp.exp(z - m)
-    return e / (e[..., 0] + e[..., 1] + e[..., 2])[..., None]
-  a = _jit_ms(lambda z: jax.nn.softmax(z, axis=-1).mean(axis=0), x)
-  b = _jit_ms(lambda z: softmax3(z).mean(axis=0), x)
-  c = _jit_ms(lambda z: softmax3(z)[0], x)
-  d = float(jnp.max(jnp.abs(jax.nn.softmax(x, axis=-1).mean(axis=0) - softmax3(x)[0])))
-  print(f"  eval-step output softmax [1, P, 3]: jax.nn.softmax(.).mean(0) {a:.2f}; explicit 3-class "
-        f"softmax .mean(0) {b:.2f}; explicit, [0] for B = 1 {c:.2f} (max abs diff {d:.1e})")
-  for h, w, ch in ((256, 256, 32), (32, 1024, 32), (128, 128, 64)):
-    g = jnp.asarray(rng.normal(size=(1, h, w, ch)), jnp.float32)
-    co = jnp.asarray(np.stack([rng.uniform(0, h, points), rng.uniform(0, w, points)], -1)[None], jnp.float32)
-
-    def weighted(grid, coords):   # the 4 taps weighted by a broadcast multiply and a sum over taps
-      def one(gr, cc):
-        idx, wts = pj.bilinear_corners(cc, h, w, True)
-        taps = jnp.take(gr.reshape(h * w, ch), idx, axis=0, mode="clip")
-        return (taps * wts[..., None]).sum(axis=-2)
+    def einsum_gather(grid, coords):   # the formulation before issue 13: a batched dot, K = 4
+      def one(g_, c_):
+        idx, wts = pj.bilinear_corners(c_, h, w, True)
+        return jnp.einsum("pkc,pk->pc", jnp.take(g_.reshape(h * w, ch), idx, axis=0, mode="clip"), wts)
       return jax.vmap(one)(grid, coords)
-    a = _jit_ms(lambda gr, cc: pj.gather_from_grid(gr, cc, True), g, co)
-    b = _jit_ms(weighted, g, co)
-    d = float(jnp.max(jnp.abs(pj.gather_from_grid(g, co, True) - weighted(g, co))))
-    print(f"  B2P/R2P gather, grid {h}x{w}x{ch}: take + einsum (current) {a:.2f}; take + multiply + "
-          f"sum {b:.2f} (max abs diff {d:.1e})")
-  for cells, ch in ((3 * 512 * 512, 64), (32 * 1024, 32), (256 * 256, 64)):
-    f = jnp.asarray(rng.normal(size=(points, ch)), jnp.float32)
-    seg = jnp.asarray(rng.integers(0, cells, points), jnp.int32)
-    ok = jnp.ones(points, bool)
-
-    def sorted_max(feats, cell, valid):   # sort by cell first, then a sorted segment_max
-      o = jnp.argsort(cell)
-      out = jax.ops.segment_max(feats[o], cell[o], num_segments=cells, indices_are_sorted=True)
-      return jnp.where(jnp.isneginf(out), 0.0, out)
-    a = _jit_ms(lambda fe, ce, va: pj.scatter_max(fe, ce, va, cells), f, seg, ok)
-    b = _jit_ms(sorted_max, f, seg, ok)
-    print(f"  P2B/P2R scatter into {cells} cells x {ch}: segment_max (current) {a:.2f}; argsort + "
-          f"sorted segment_max {b:.2f}")
-  # The first P2B: three frames' point features (>= 0: the point encoder ends with a ReLU) into
-  # S x S maps, then the transpose to [B, S, S, F * C] that the model does.
+    a = _jit_ms(einsum_gather, gr, co)
+    b_ = _jit_ms(lambda g_, c_: pj.gather_from_grid(g_, c_, True), gr, co)
+    d = float(jnp.max(jnp.abs(pj.gather_from_grid(gr, co, True) - einsum_gather(gr, co))))
+    print(f"  B2P/R2P gather of {points} points from {h}x{w}x{ch}: take + einsum (before) {a:.2f}; "
+          f"take + 4-term sum (now) {b_:.2f} (max abs diff {d:.1e})")
   size, nf, c0 = (128, 3, 32) if points <= 40000 else (512, 3, 64)
-  pe = jnp.asarray(np.maximum(rng.normal(size=(nf, points, c0)), 0), jnp.float32)
-  crd = jnp.asarray(rng.uniform(0, size, (nf, points, 2)), jnp.float32)
-  val = jnp.asarray(rng.random((nf, points)) < 0.9)
+  pe = jnp.asarray(np.maximum(rng.normal(size=(1, nf, points, c0)), 0), jnp.float32)
+  crd = jnp.asarray(rng.uniform(0, size, (1, nf, points, 2)), jnp.float32)
+  val = jnp.asarray(rng.random((1, nf, points)) < 0.9)
 
-  def p2b_model(f, c, v):
-    maps = pj.scatter_to_grid(f, c, v, size, size, "trunc")
+  def p2b_before(f, c, v):
+    maps = pj.scatter_to_grid(f[0], c[0], v[0], size, size, "trunc")
     return jnp.transpose(maps.reshape(1, nf, size, size, c0), (0, 2, 3, 1, 4)).reshape(1, size, size, nf * c0)
-
-  def p2b_direct(f, c, v):   # segment (cell, frame): no transpose; zero start (features >= 0)
-    cell = pj.cell_index(c, v, size, size, "trunc")                       # [F, P]
-    seg = jnp.where(cell >= 0, cell * nf + jnp.arange(nf)[:, None], size * size * nf)
-    out = jnp.zeros((size * size * nf, c0), f.dtype).at[seg.reshape(-1)].max(f.reshape(-1, c0), mode="drop")
-    return out.reshape(1, size, size, nf * c0)
-  a = _jit_ms(p2b_model, pe, crd, val)
-  b = _jit_ms(p2b_direct, pe, crd, val)
-  d = float(jnp.max(jnp.abs(p2b_model(pe, crd, val) - p2b_direct(pe, crd, val))))
-  print(f"  first P2B, {nf} frames into {size}x{size}x{c0}: scatter_to_grid + transpose (current) {a:.2f}; "
-        f"(cell, frame) segments, zero start, no transpose {b:.2f} (max abs diff {d:.1e})")
-  # DownSample's 1x1 convolution at the MVE 1 input resolution, as a convolution and as a dot.
-  xin = jnp.asarray(rng.normal(size=(1, size, size, nf * c0)), jnp.float32)
-  k1 = jnp.asarray(rng.normal(size=(1, 1, nf * c0, 32)), jnp.float32)
-  conv = lambda x_, k_: jax.lax.conv_general_dilated(x_, k_, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
-  a = _jit_ms(conv, xin, k1)
-  b = _jit_ms(lambda x_, k_: (x_.reshape(-1, nf * c0) @ k_[0, 0]).reshape(1, size, size, 32), xin, k1)
-  print(f"  1x1 convolution {size}x{size}x{nf * c0} -> 32: lax.conv {a:.2f}; reshape + dot {b:.2f}")
-  for k in (7, 8):
-    xs = jnp.asarray(rng.normal(size=(3 * points, k)), jnp.float32)
-    wm = jnp.asarray(rng.normal(size=(k, 64)), jnp.float32)
-    print(f"  point encoder first Dense [{3 * points}, {k}] @ [{k}, 64]: {_jit_ms(lambda p, q: p @ q, xs, wm):.2f}")
+  a = _jit_ms(p2b_before, pe, crd, val)
+  b_ = _jit_ms(lambda f, c, v: pj.scatter_frames_to_grid(f, c, v, size, size, "trunc"), pe, crd, val)
+  same = bool(jnp.array_equal(p2b_before(pe, crd, val), pj.scatter_frames_to_grid(pe, crd, val, size, size, "trunc")))
+  print(f"  first P2B, {nf} x {points} points into {size}x{size}x{nf * c0}: per-frame maps + transpose "
+        f"(before) {a:.2f}; (cell, frame) segments, zero start (now) {b_:.2f} (bit-identical: {same})")
 
 
 if __name__ == "__main__":

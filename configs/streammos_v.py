@@ -14,6 +14,7 @@ def get_config() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   c.name = "streammos_v"
   c.seed = 0
+  c.cpu_library = "eigen"           # CPU only: XLA's Eigen convolutions / dots, YNNPACK off ("xla_default"); xla_options.py
 
   # Geometry shared by the data layer and the network.
   c.grid = ml_collections.ConfigDict()

@@ -10,9 +10,26 @@ def crop_mask(xyz_Px3: np.ndarray, grid) -> np.ndarray:
   """True for finite points with crop_min <= p < crop_max on every axis."""
   lo = np.asarray(grid.crop_min, np.float64)
   hi = np.asarray(grid.crop_max, np.float64)
+  if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+    with np.errstate(invalid="ignore"):
+      inside = (xyz_Px3 >= lo) & (xyz_Px3 < hi)
+    return np.all(inside, axis=1) & np.all(np.isfinite(xyz_Px3), axis=1)
+  # Column by column (a reduction over a length-3 axis is slow in NumPy). With finite bounds
+  # the comparisons are False for NaN and +-inf, so no separate finiteness test is needed.
   with np.errstate(invalid="ignore"):
-    inside = (xyz_Px3 >= lo) & (xyz_Px3 < hi)
-  return np.all(inside, axis=1) & np.all(np.isfinite(xyz_Px3), axis=1)
+    m = (xyz_Px3[:, 0] >= lo[0]) & (xyz_Px3[:, 0] < hi[0])
+    for k in (1, 2):
+      m &= (xyz_Px3[:, k] >= lo[k]) & (xyz_Px3[:, k] < hi[k])
+  return m
+
+
+def _sum_sq(xyz_Px3: np.ndarray) -> np.ndarray:
+  """x*x + y*y + z*z, summed in that order: the bits of np.sum(xyz * xyz, axis=1), faster."""
+  x, y, z = xyz_Px3[:, 0], xyz_Px3[:, 1], xyz_Px3[:, 2]
+  out = x * x
+  out += y * y
+  out += z * z
+  return out
 
 
 def bev_cell_size(grid) -> np.ndarray:
@@ -31,7 +48,7 @@ def point_features(xyz_Px3: np.ndarray, remission_P: np.ndarray, grid) -> np.nda
   out_Px7 = np.empty((xyz.shape[0], NUM_FEATURES), np.float32)
   out_Px7[:, :3] = xyz
   out_Px7[:, 3] = remission_P
-  out_Px7[:, 4] = np.sqrt(np.sum(xyz * xyz, axis=1))
+  out_Px7[:, 4] = np.sqrt(_sum_sq(xyz))
   cell = bev_cell_size(grid).astype(np.float32)
   lo = np.asarray(grid.crop_min[:2], np.float32)
   coord_Px2 = (xyz[:, :2] - lo) / cell
@@ -56,7 +73,7 @@ def point_coords(xyz_Px3: np.ndarray, grid, sensor) -> np.ndarray:
   d_theta = np.float32(np.deg2rad(sensor.fov_up_deg - sensor.fov_down_deg) / sensor.rv_height)
   d_phi = np.float32(2.0 * np.pi / sensor.rv_width)
   with np.errstate(invalid="ignore", divide="ignore"):
-    d = np.sqrt(np.sum(xyz * xyz, axis=1)) + np.float32(1e-12)
+    d = np.sqrt(_sum_sq(xyz)) + np.float32(1e-12)
     out_Px4[:, 2] = (fov_up - np.arcsin(xyz[:, 2] / d)) / d_theta
     out_Px4[:, 3] = (np.float32(np.pi) - np.arctan2(xyz[:, 0], xyz[:, 1])) / d_phi
   return out_Px4

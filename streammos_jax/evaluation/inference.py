@@ -24,6 +24,7 @@ from streammos_jax.data import label_maps
 from streammos_jax.data.features import point_coords, point_features
 from streammos_jax.data.loader import background
 from streammos_jax.model import streammos as model
+from streammos_jax.xla_options import compiler_options
 
 FLIPS = ((1.0, 1.0), (-1.0, 1.0), (1.0, -1.0), (-1.0, -1.0))
 
@@ -55,7 +56,7 @@ def make_eval_step(config):
     movable = jax.nn.softmax(outputs["movable_BxPx3"], axis=-1).mean(axis=0) if head2 else None
     return motion, movable, new_memory
 
-  return jax.jit(step)
+  return jax.jit(step, compiler_options=compiler_options(config))
 
 
 def num_compilations(step_fn) -> int:

@@ -119,7 +119,13 @@ def bilinear_gather(grid_HxWxC: jax.Array, coords_Px2: jax.Array,
   idx_Px4, wts_Px4 = bilinear_corners(coords_Px2, h, w, align_corners)
   flat_HWxC = grid_HxWxC.reshape(h * w, c)
   taps_Px4xC = jnp.take(flat_HWxC, idx_Px4, axis=0, mode="clip")
-  return jnp.einsum("pkc,pk->pc", taps_Px4xC, wts_Px4.astype(grid_HxWxC.dtype))
+  wts_Px4 = wts_Px4.astype(grid_HxWxC.dtype)
+  # The four taps summed explicitly (one elementwise fusion with the gather): 3-10x faster on
+  # XLA:CPU than the equivalent einsum, a batched dot of K = 4 (docs/SPEED.md).
+  out = taps_Px4xC[:, 0] * wts_Px4[:, 0:1]
+  for k in range(1, 4):
+    out = out + taps_Px4xC[:, k] * wts_Px4[:, k:k + 1]
+  return out
 
 
 def scatter_to_grid(feats_BxPxC: jax.Array, coords_BxPx2: jax.Array, valid_BxP: jax.Array,
@@ -131,6 +137,26 @@ def scatter_to_grid(feats_BxPxC: jax.Array, coords_BxPx2: jax.Array, valid_BxP: 
   flat_cell = jnp.where(cell_BxP >= 0, cell_BxP + offs, -1).reshape(b * p)
   out = scatter_max(feats_BxPxC.reshape(b * p, c), flat_cell, flat_cell >= 0, b * h * w)
   return out.reshape(b, h, w, c)
+
+
+def scatter_frames_to_grid(feats_BxFxPxC: jax.Array, coords_BxFxPx2: jax.Array,
+                           valid_BxFxP: jax.Array, h: int, w: int,
+                           rounding: str = "floor") -> jax.Array:
+  """P2B of F frames into one map [B, h, w, F*C] (frame f in channels f*C:(f+1)*C).
+
+  One scatter-max into (cell, frame) segments, written in the map's own layout (no per-frame
+  maps and no transpose), into a zero start: equal to per-frame `scatter_to_grid` followed by
+  the channel concatenation **for features >= 0** (the point encoder ends with a ReLU), which
+  callers must ensure.
+  """
+  b, nf, p, c = feats_BxFxPxC.shape
+  cell_BxFxP = cell_index(coords_BxFxPx2, valid_BxFxP, h, w, rounding)
+  seg = (jnp.arange(b, dtype=jnp.int32)[:, None, None] * (h * w) + cell_BxFxP) * nf + \
+      jnp.arange(nf, dtype=jnp.int32)[None, :, None]
+  seg = jnp.where(cell_BxFxP >= 0, seg, b * h * w * nf).reshape(-1)
+  start = jnp.zeros((b * h * w * nf + 1, c), feats_BxFxPxC.dtype)
+  out = start.at[seg].max(feats_BxFxPxC.reshape(-1, c), mode="drop")[:-1]
+  return out.reshape(b, h, w, nf * c)
 
 
 def gather_from_grid(grid_BxHxWxC: jax.Array, coords_BxPx2: jax.Array,

@@ -34,7 +34,7 @@ from streammos_jax.model.blocks import ConvStage, PointEncoder, PointHead, batch
 from streammos_jax.model.encoder import MVELayer
 from streammos_jax.model.fusion import TemporalFusion
 from streammos_jax.model.projections import (bev_coords, cell_index, gather_from_grid,
-                                             rv_coords, scatter_to_grid)
+                                             rv_coords, scatter_frames_to_grid)
 from streammos_jax.model.resize import resize_align_corners
 
 Array = jax.Array
@@ -83,10 +83,8 @@ class StreamMOS(nn.Module):
     else:
       bev_all = coords_BxFxPx4[..., :2]
       rv0 = coords_BxFxPx4[:, 0, :, 2:]
-    maps = scatter_to_grid(pe.reshape(b * nf, p, c0), bev_all.reshape(b * nf, p, 2),
-                           valid_BxFxP.reshape(b * nf, p), s, s, rounding)
-    bev_BxSxSxFC = jnp.transpose(maps.reshape(b, nf, s, s, c0), (0, 2, 3, 1, 4)).reshape(
-        b, s, s, nf * c0)
+    # Zero-start scatter of all frames at once: exact because `pe` >= 0 (it ends with a ReLU).
+    bev_BxSxSxFC = scatter_frames_to_grid(pe, bev_all, valid_BxFxP, s, s, rounding)
 
     # Current frame's points carry features between views. Coordinates at lower resolutions are
     # the full-resolution ones times 1/2 and 1/4 (exact in floating point), as the authors do.

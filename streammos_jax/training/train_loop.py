@@ -19,6 +19,7 @@ from streammos_jax.training import optim
 from streammos_jax.training.logging_utils import MetricWriter
 from streammos_jax.training.train_step import (create_state, data_mesh, jit_train_step, make_train_step,
                                                put_batch, stage_config)
+from streammos_jax.xla_options import compiler_options
 
 
 class TrainingError(RuntimeError):
@@ -101,7 +102,7 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
   if config.train.batch_size % mesh.size:
     raise TrainingError(f"train.batch_size={config.train.batch_size} is not divisible by the "
                         f"{mesh.size} devices")
-  step_fn = jit_train_step(make_train_step(config, stage, tx, schedule), mesh)
+  step_fn = jit_train_step(make_train_step(config, stage, tx, schedule), mesh, compiler_options(config))
   state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
 
   loader = TrainLoader(train_ds, config.train.batch_size, seed=config.seed, start_step=start_step,

@@ -114,11 +114,15 @@ def data_mesh() -> jax.sharding.Mesh:
   return jax.sharding.Mesh(np.array(jax.devices()), ("data",))
 
 
-def jit_train_step(train_step: Callable, mesh: jax.sharding.Mesh) -> Callable:
-  """Data-parallel jit: state replicated, batch sharded on its leading axis."""
+def jit_train_step(train_step: Callable, mesh: jax.sharding.Mesh,
+                   compiler_options: dict | None = None) -> Callable:
+  """Data-parallel jit: state replicated, batch sharded on its leading axis.
+
+  `compiler_options`: `xla_options.compiler_options(config)` (the CPU convolution library).
+  """
   repl = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
   return jax.jit(train_step, in_shardings=(repl, batch_sharding(mesh)), out_shardings=(repl, repl),
-                 donate_argnums=(0,))
+                 donate_argnums=(0,), compiler_options=compiler_options)
 
 
 def batch_sharding(mesh: jax.sharding.Mesh) -> jax.sharding.NamedSharding:
