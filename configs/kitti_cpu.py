@@ -37,6 +37,7 @@ def get_config():
   c.data.test_sequences = ("21",)
   c.data.points_per_frame = 20_000
   c.data.augment.copy_paste_max = 8
+  c.train.init_from = "ckpt"         # the small model (README main command): a curriculum, see docstring
   c.train.epochs = 1                   # 108 steps of 13.3 s (measured) = 24 min, within 30 with validation
   c.train.decay_every_epochs = 0.75
   c.train.checkpoint_every = 50

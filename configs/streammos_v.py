@@ -81,6 +81,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.train.batch_size = 6
   c.train.epochs = 48
   c.train.lr = 0.02
+  c.train.init_from = ""             # stage 1 from another run's weights (training/warm_start.py); "": fresh
   c.train.momentum = 0.9
   c.train.nesterov = True
   c.train.weight_decay = 1e-3

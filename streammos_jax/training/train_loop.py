@@ -19,6 +19,7 @@ from streammos_jax.training import optim
 from streammos_jax.training.logging_utils import MetricWriter
 from streammos_jax.training.train_step import (create_state, data_mesh, jit_train_step, make_train_step,
                                                put_batch, stage_config)
+from streammos_jax.training.warm_start import WarmStartError, warm_start
 from streammos_jax.xla_options import compiler_options
 
 
@@ -97,6 +98,12 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
     start_step = int(meta["step"])
   elif stage == 2:
     state, _ = load_stage1_into(state, workdir)
+  elif config.train.get("init_from"):
+    try:
+      state, line = warm_start(state, config.train.init_from)
+    except WarmStartError as e:
+      raise TrainingError(str(e)) from None
+    print(line, flush=True)
   writer = MetricWriter(workdir, stage)
   mesh = data_mesh()
   if config.train.batch_size % mesh.size:
