@@ -160,3 +160,42 @@ def test_lr_schedule_warmup_and_fractional_decay():
   np.testing.assert_allclose(lr[138:], 0.0002, rtol=1e-5)
   whole = optim.lr_schedule(0.02, 200, 98, 0.0, 2, 0.1)        # an int K as in configs/small.py
   assert float(whole(195)) == pytest.approx(0.02) and float(whole(196)) == pytest.approx(0.002)
+
+
+def _state(config, stage: int = 1):
+  from streammos_jax.training import optim
+  from streammos_jax.training.train_step import create_state, stage_config
+  c = stage_config(config, stage)
+  return create_state(c, stage, optim.lr_schedule(0.1, 2, 2, 0.01, 1, 0.1), jax.random.PRNGKey(c.seed + 7))[0]
+
+
+def test_warm_start_copies_weights_and_resizes_the_memory_embedding(stage1_workdir, tiny_root):
+  from streammos_jax.training.warm_start import warm_start
+  src = _leaves(_params(stage1_workdir, 1)["params"])
+  c = tiny_train_config(tiny_root, 1)
+  c.grid.bev_size = 2 * c.grid.bev_size            # another grid: memory tokens 4x as many
+  state, line = warm_start(_state(c), stage1_workdir)
+  got = _leaves(state.params)
+  emb = [k for k in got if k.endswith("['memory_embedding']")][0]
+  assert got[emb].shape[0] == 4 * src[emb].shape[0] and "1 resized" in line
+  s_old, s_new = int(np.sqrt(src[emb].shape[0])), int(np.sqrt(got[emb].shape[0]))
+  old = src[emb].reshape(s_old, s_old, -1)
+  new = got[emb].reshape(s_new, s_new, -1)
+  # Bilinear upsampling by 2: each new 2x2 block averages to about its old cell; corners equal.
+  np.testing.assert_allclose(new[0, 0], old[0, 0], rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(new.mean((0, 1)), old.mean((0, 1)), rtol=1e-4, atol=1e-5)
+  for k in got:
+    if k != emb:
+      np.testing.assert_array_equal(got[k], src[k], err_msg=k)
+
+
+def test_warm_start_refuses_another_network(stage1_workdir, tiny_root, tmp_path):
+  from streammos_jax.training.warm_start import WarmStartError, warm_start
+  c = tiny_train_config(tiny_root, 1)
+  c.model.point_channels = 2 * c.model.point_channels
+  with pytest.raises(WarmStartError, match="same network"):
+    warm_start(_state(c), stage1_workdir)
+  c = tiny_train_config(tiny_root, 1)
+  c.train.init_from = str(tmp_path / "nothing")
+  with pytest.raises(TrainingError, match="names no folder"):
+    train(c, str(tmp_path / "w"), stage=1, progress=False)
