@@ -1,5 +1,6 @@
 """StreamMOS-V for real KITTI scans, trained on the simulator's `kitti` preset on this 2-core CPU.
 
+    python train.py --stage 1                                                      # the small model, ckpt/ (first)
     python train.py --stage 1 --config configs/kitti_cpu.py --workdir ckpt_kitti   # writes data/kitti_synthetic
     python train.py --stage 2 --config configs/kitti_cpu.py --workdir ckpt_kitti
     python -m streammos_jax.evaluation.real_table --checkpoint ckpt_kitti          # the real-data table
@@ -8,17 +9,23 @@ Deltas from configs/small.py (whose network, batch and schedule it keeps; the au
 stay on, except test-time augmentation, which costs 4x here): the paper's 100 m crop and HDL-64E
 range view (64 x 2048, +3 to -25 deg) so that real 124k-point scans go in whole, a 256 x 256 BEV
 grid (0.39 m cells, memory 32 x 32 tokens); training resamples 20,000 points per frame; the
-smallest eval bucket stays 32,768 (a real scan, ~120k points in the crop, pads to 131,072). Data: the simulator's `kitti` preset (train 11-19, val 20, test 21, 50 frames each;
+smallest eval bucket stays 32,768 (a real scan, ~120k points in the crop, pads to 131,072). Data:
+the simulator's `kitti` preset (train 11-19, val 20, test 21, 50 frames each;
 streammos_jax/synthetic/kitti_sim.py), generated on first use. Real scans are never used to train,
 tune or select: the real-data table is a measurement (docs/RESULTS.md).
 
-Measured so far: a stage-1 step (B = 4, T = 3, 20k points) takes 13.3 s on this CPU with nothing
-else running (`--config.train.max_steps=5`, steps 2-5), so one epoch (9 x 48 runs / 4 = 108 steps)
-is about 24 min. On the real mini sequence 07 (10 scans, padded to 131,072 points) the 5-step
-checkpoint took network 783 ms + voting 82 ms per frame (medians; whole frame 434 ms, the host
-voting overlapping the next network step): `python evaluate.py --checkpoint W --data-root
-../shared/data/semantickitti-mini --sequences 07`. The full two-stage run and its real-data result
-are not measured yet.
+A curriculum: stage 1 starts from the small model's stage-1 weights (`train.init_from = "ckpt"`,
+training/warm_start.py; the network is the same, the memory embedding is resized from 16 x 16 to
+32 x 32 tokens), because one epoch at this scale is not enough to learn motion from scratch: a
+fresh start (seed 0, `--config.train.init_from=""`) ended its 108 steps with the point loss where
+it began (cross-entropy 1.38 at step 20, 1.21 at 108) and a simulated-val moving IoU of 0.0. So
+the kitti model costs the small model's training (~16-57 min here) plus its own.
+
+Measured: a stage-1 step (B = 4, T = 3, 20k points) took 13.3 s on this CPU with nothing else
+running before issue 13's CPU library switch (`--config.train.max_steps=5`, steps 2-5), so one
+epoch (9 x 48 runs / 4 = 108 steps) is about 24 min; the fresh seed-0 run took 2340 s wall, ~540 s
+of it paused for benchmarks (validation included, other jobs sharing the CPU). The fine-tuned
+runs and their real-data result: docs/RESULTS.md, "Real SemanticKITTI scans".
 """
 from configs import small, streammos_v
 
