@@ -13,6 +13,9 @@ Predictions are noisy truth: 3 % of the MOS and movable labels flipped, points o
 (and 2 % at random) unlabelled, plus 3 random movable blobs on simulated frames.
 `network ms`: the small model's jitted eval step (random init, head 2 on) on the window that the
 small config's data layer builds for the same frame (min of 3 after a warm-up).
+The "after" kernels are compiled with numba (evaluation/voting_kernels*.py): the first frame's
+wall time (compilation, or loading them from numba's on-disk cache) is printed apart, never
+counted in the table.
 """
 from __future__ import annotations
 
@@ -79,6 +82,17 @@ def _refine(lib, memory, frame, cfg, instance: bool):
   seen = raw > 0
   memory.push(xyz[seen], raw[seen], pose)
   return out
+
+
+def first_call_s(frames, cfg) -> float:
+  """Wall seconds of the very first refine (memory of 2 frames, instance voting on) in this
+  process: numba compiles the kernels here, or loads them from its cache."""
+  mem = voting.LongTermMemory(cfg.eval.memory_frames)
+  for f in frames[:2]:
+    _refine(voting, mem, f, cfg, instance=False)
+  t0 = time.perf_counter()
+  _refine(voting, mem, frames[2], cfg, instance=True)
+  return time.perf_counter() - t0
 
 
 def bench_case(frames, cfg, timed: int, repeats: int) -> dict:
@@ -162,9 +176,14 @@ def main() -> None:
   else:
     print(f"(no real scans at {REAL}: real rows skipped)")
   rows = []
+  first = None
   try:
     for name, cfg, root, seq, blobs in cases:
       frames = _frames(root, seq, n, cfg, blobs)
+      if first is None:
+        t0 = time.perf_counter()
+        _refine(voting, voting.LongTermMemory(2), frames[0], cfg, instance=False)
+        first = (time.perf_counter() - t0, first_call_s(frames, cfg))
       r = bench_case(frames, cfg, args.frames, args.repeats)
       r["net"], r["pad"] = (float("nan"), 0) if args.no_network else network_ms(root, seq, 8)
       r["name"], r["cfg"] = name, f"{cfg.eval.voxel_size[0]:.3f} m"
@@ -184,6 +203,9 @@ def main() -> None:
     print(f"| {r['name']:34s} | {r['points']:7d} | {r['mem']:7d} | {r['cfg']:>7s} | "
           f"{r['reference_voting', False]:8.1f} | {r['voting', False]:7.1f} | {before:10.1f} | {after:9.1f} | "
           f"{before / after:7.1f}x | {r['net']:7.1f} | {100 * after / r['net']:8.1f}% |")
+  print(f"first calls of the numba kernels in this process (not in the table): {first[0]:.2f} s (a frame, "
+        f"empty memory, no instance voting) + {first[1]:.2f} s (the first frame with memory and instance "
+        f"voting): compilation, or loading numba's on-disk cache")
   if not args.no_network:
     print("network: small model (configs/small.py, head 2), eval step on the padded window of the "
           "frame: " + ", ".join(f"{k} points" for k in sorted(k for k in _NET if isinstance(k, int))))

@@ -158,8 +158,8 @@ def test_edge_cases_identical(monkeypatch):
     assert len(m) == 0 and m.get(np.eye(4)) == ([], [])
   with pytest.raises(ValueError):
     voting.voxel_vote(cur, lab[:3000], mem, mlab[:1], vs, lo, hi)
-  # voxel_vote leaves the memory's voxel columns for instance_vote on the same read-only arrays;
-  # boxes that reach outside that crop, or other arrays, take the general path: same labels.
+  # The memory's read-only arrays and writable copies of them, boxes inside and reaching outside
+  # the crop (once a shortcut of the NumPy version): same labels.
   memories = {lib: lib.LongTermMemory(3) for lib in (ref, voting)}
   for t in range(3):
     for lib, m in memories.items():
@@ -205,3 +205,153 @@ def test_dbscan_matches_sklearn():
             (rng.normal(size=(40, 3)).astype(np.float32), 0.5, 3)]     # small: scikit-learn itself
   for pts, eps, ms in cases:
     np.testing.assert_array_equal(dbscan_labels(pts, eps, ms), DBSCAN(eps=eps, min_samples=ms).fit_predict(pts))
+
+
+def test_voxel_hash_table_growth(monkeypatch):
+  """Grids over _DENSE_LIMIT cells use a hash table; one too small for the frame's voxels is
+  doubled until they fit (here from 16 cells), and shrinks back later: same labels throughout."""
+  rng = np.random.default_rng(7)
+  vs, lo, hi = (0.2, 0.2, 0.2), (-5.0, -5.0, -2.0), (5.0, 5.0, 2.0)
+  cur = rng.uniform(-6, 6, size=(4000, 3)).astype(np.float32)
+  lab = rng.integers(0, 3, size=4000).astype(np.int32)
+  mem = [rng.uniform(-6, 6, size=(n, 3)).astype(np.float32) for n in (3000, 100)]
+  mlab = [rng.integers(0, 3, size=len(m)) for m in mem]
+  want = ref.voxel_vote(cur, lab, mem, mlab, vs, lo, hi)
+  monkeypatch.setattr(voting, "_DENSE_LIMIT", 0)
+  monkeypatch.setattr(voting, "_TABLE_MIN", 16)
+  monkeypatch.setattr(voting._local, "hash_size", 16, raising=False)
+  for _ in range(2):   # grows, then starts from the grown size
+    np.testing.assert_array_equal(voting.voxel_vote(cur, lab, mem, mlab, vs, lo, hi), want)
+  np.testing.assert_array_equal(voting.voxel_vote(cur[:50], lab[:50], mem, mlab, vs, lo, hi),
+                                ref.voxel_vote(cur[:50], lab[:50], mem, mlab, vs, lo, hi))
+  assert voting._local.hash_size < 1024                # shrunk for the small frame
+  monkeypatch.undo()
+  np.testing.assert_array_equal(voting.voxel_vote(cur, lab, mem, mlab, vs, lo, hi), want)  # dense again
+
+
+def test_memory_buffers_reused_only_when_released():
+  """get() reuses the float32 buffers of arrays nobody holds any more, never of held ones."""
+  rng = np.random.default_rng(8)
+  mem, mem_ref = voting.LongTermMemory(2), ref.LongTermMemory(2)
+  for k in range(2):
+    xyz = rng.uniform(-5, 5, size=(500 + 100 * k, 3))
+    for m in (mem, mem_ref):
+      m.push(xyz, np.full(len(xyz), 1), np.eye(4))
+  poses = [np.eye(4), np.eye(4)]
+  poses[1][:3, 3] = (1.0, -2.0, 0.5)
+  held, _ = mem.get(poses[0])
+  column = held[0][:, 1]                               # a derived view keeps its buffer too
+  kept = [a.copy() for a in held]
+  for pose in poses * 3:
+    got, _ = mem.get(pose)
+    for a, b in zip(got, mem_ref.get(pose)[0]):
+      np.testing.assert_array_equal(a, b)
+  for a, b in zip(held, kept):
+    np.testing.assert_array_equal(a, b)                # untouched by the later get() calls
+  del held
+  np.testing.assert_array_equal(column, kept[0][:, 1])
+  assert len(mem._pool) <= 4
+
+
+def test_box_votes_match_brute_force():
+  """Owner-grid box votes against a direct count: overlapping boxes, empty ones (bottom above
+  the top), bounds equal to point coordinates, NaN and far-away points, labels 0 and 3."""
+  from streammos_jax.evaluation.boxes import box_votes
+  rng = np.random.default_rng(9)
+  pts = rng.uniform(-20, 20, size=(20000, 3)).astype(np.float32)
+  pts[:10] = np.nan
+  pts[10:20] = 1e30
+  lab = rng.integers(0, 4, size=len(pts))
+  centre = rng.uniform(-15, 15, size=(40, 3))
+  lo = centre - rng.uniform(0.1, 4, size=(40, 3))
+  hi = centre + rng.uniform(0.1, 4, size=(40, 3))
+  lo[:5] = pts[20:25].astype(np.float64)               # bounds on points: inclusive
+  hi[:5] = lo[:5] + 2
+  hi[5:10] = pts[25:30].astype(np.float64)
+  lo[5:10] = hi[5:10] - 2
+  lo[10:15, 2] = hi[10:15, 2] + 0.1                    # empty
+  sets = [(pts[:7000], lab[:7000]), (np.asfortranarray(pts[7000:]), lab[7000:].astype(np.int16))]
+  mv, st = box_votes(lo, hi, sets)
+  inside = np.all((pts[:, None, :] >= lo[None]) & (pts[:, None, :] <= hi[None]), axis=2)
+  np.testing.assert_array_equal(mv, (inside & (lab == 2)[:, None]).sum(axis=0))
+  np.testing.assert_array_equal(st, (inside & (lab == 1)[:, None]).sum(axis=0))
+  assert np.all(inside[np.arange(20, 30), np.arange(10)])  # each on its own bound
+  assert mv[10:15].sum() + st[10:15].sum() == 0
+
+
+def test_dbscan_matches_sklearn_more():
+  """Our DBSCAN against scikit-learn: tall columns of cells, a line, all-equal points, large
+  min_samples, coordinates far from the origin, points on cell borders, the int64-overflow
+  fallback (tiny eps over a wide extent)."""
+  rng = np.random.default_rng(11)
+  cases = []
+  for seed in range(4):
+    r = np.random.default_rng(seed)
+    pts = np.concatenate([c + r.normal(scale=s, size=(300, 3)) * [1, 1, 6] for c, s in
+                          zip(r.uniform(-3, 3, size=(6, 3)), r.uniform(0.05, 0.4, size=6))])
+    cases += [(pts.astype(np.float32), 0.3, 5), (pts.astype(np.float32), 0.25, 20)]
+  line = np.zeros((200, 3), np.float32)
+  line[:, 2] = np.arange(200, dtype=np.float32) * np.float32(0.1)   # spacing 0.1: a chain
+  side = 0.3 / np.sqrt(3.0) * (1 - 1e-7)
+  border = (np.arange(300).reshape(100, 3) % 7 * side).astype(np.float32)
+  cases += [(line, 0.1, 3), (line, 0.09999, 2), (np.ones((100, 3), np.float32), 0.3, 50),
+            ((rng.normal(size=(500, 3)) + 1e4).astype(np.float32), 0.4, 4), (border, 0.3, 3),
+            (np.array([[0, 0, 0], [1e6, 1e6, 1e6], [0, 0, 1e-7]] * 30, np.float32), 1e-9, 3)]
+  for pts, eps, ms in cases:
+    np.testing.assert_array_equal(dbscan_labels(pts, eps, ms), DBSCAN(eps=eps, min_samples=ms).fit_predict(pts),
+                                  err_msg=f"eps={eps} min_samples={ms} n={len(pts)}")
+
+
+def test_numba_kernels_cached(tmp_path):
+  """The compiled kernels go to the on-disk cache (NUMBA_CACHE_DIR here): a second process loads
+  them instead of compiling, with the same labels."""
+  import json
+  import subprocess
+  script = (
+    "import json, numpy as np\n"
+    "from streammos_jax.evaluation import voting, voting_kernels as K, voting_kernels_dbscan as D\n"
+    "rng = np.random.default_rng(0)\n"
+    "xyz = rng.uniform(-3, 3, size=(400, 3)).astype(np.float32)\n"
+    "lab = rng.integers(0, 3, size=400).astype(np.int32)\n"
+    "mem = voting.LongTermMemory(2)\n"
+    "mem.push(xyz, lab, np.eye(4)); mem.push(xyz + 0.1, lab, np.eye(4))\n"
+    "mx, ml = mem.get(np.eye(4))\n"
+    "v = voting.voxel_vote(xyz, lab, mx, ml, (0.2, 0.2, 0.2), (-2, -2, -2), (2, 2, 2))\n"
+    "i = voting.instance_vote(xyz, v, np.full(400, 2), mx, ml, eps=0.6, min_samples=3)\n"
+    "fns = [K.shift_to_f32, K.voxel_keys, K.current_slots, K.voter_keys, K.count_dense, D.dbscan, K.box_votes]\n"
+    "print(json.dumps(dict(hits=sum(sum(f.stats.cache_hits.values()) for f in fns),\n"
+    "                      misses=sum(sum(f.stats.cache_misses.values()) for f in fns),\n"
+    "                      labels=np.concatenate([v, i]).tolist())))\n")
+  env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+  runs = [json.loads(subprocess.run([sys.executable, "-c", script], env=env, cwd=REPO_ROOT, check=True,
+                                    capture_output=True, text=True).stdout.splitlines()[-1]) for _ in range(2)]
+  assert runs[0]["misses"] > 0 and runs[0]["hits"] == 0            # compiled, written to the cache
+  assert runs[1]["misses"] == 0 and runs[1]["hits"] == runs[0]["misses"]   # loaded from it
+  assert runs[0]["labels"] == runs[1]["labels"]
+  assert any((tmp_path / "numba").rglob("*.nbi"))
+
+
+def test_memory_transform_paths(monkeypatch):
+  """Both memory transforms give the reference's bits: the compiled one (used when
+  _fused_transform_ok finds it equal to BLAS on this machine) and the BLAS fallback."""
+  rng = np.random.default_rng(12)
+  poses = []
+  for k in range(4):
+    c, s = np.cos(0.4 * k + 0.1), np.sin(0.4 * k + 0.1)
+    p = np.eye(4)
+    p[:3, :3] = [[c, -s, 0.01 * k], [s, c, 0], [-0.01 * k, 0, 1]]
+    p[:3, 3] = rng.normal(scale=30, size=3)
+    poses.append(p)
+  clouds = [rng.normal(scale=25, size=(3000, 3)).astype(np.float32) for _ in poses]
+  mem_ref = ref.LongTermMemory(3)
+  for xyz, p in zip(clouds, poses):
+    mem_ref.push(xyz, np.ones(len(xyz), np.int32), p)
+  want = mem_ref.get(poses[-1])[0]
+  print("compiled memory transform in use:", voting._fused_transform_ok())
+  for fused in (voting._fused_transform_ok(), False):
+    monkeypatch.setattr(voting, "_fused_transform_ok", lambda: fused)
+    mem = voting.LongTermMemory(3)
+    for xyz, p in zip(clouds, poses):
+      mem.push(xyz, np.ones(len(xyz), np.int32), p)
+    for a, b in zip(mem.get(poses[-1])[0], want):
+      np.testing.assert_array_equal(a, b)

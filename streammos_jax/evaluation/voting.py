@@ -12,23 +12,24 @@ Typical use per frame t (the caller decides whether raw or refined labels go int
 
 Speed (docs/SPEED.md, benchmarks/bench_voting.py): the labels are bit for bit those of the first
 plain-NumPy version, frozen in tests/reference_voting.py and compared against it in
-tests/test_voting_speed.py. The memory transform runs on one BLAS thread (OpenBLAS's second thread
-only spins while the network holds the cores) and hands back column-major arrays; voxel keys are
-computed column by column for in-crop voters only; a cached key -> point table replaces np.unique;
-DBSCAN is our own (evaluation/dbscan.py, scikit-learn's labels); box votes go through a coarse
-grid instead of one full scan per cluster.
+tests/test_voting_speed.py. All per-point work is compiled with numba (evaluation/voting_kernels*.py,
+cached on disk): the memory transform (BLAS's FMA chain in one pass; the BLAS product on one
+thread where that chain differs), voxel keys, key -> voxel lookups and counts, DBSCAN, box tests;
+work arrays are kept between frames (fresh memory costs page faults).
 """
 from __future__ import annotations
 
 import collections
 import functools
+import sys
 import threading
 from typing import Sequence
 
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from streammos_jax.evaluation.boxes import box_votes, box_votes_columns
+from streammos_jax.evaluation import voting_kernels as K
+from streammos_jax.evaluation.boxes import box_votes
 from streammos_jax.evaluation.dbscan import dbscan_labels
 
 STATIC, MOVING = 1, 2
@@ -45,15 +46,24 @@ def transform_points(xyz_Nx3: np.ndarray, T_4x4: np.ndarray) -> np.ndarray:
   return (np.asarray(xyz_Nx3, np.float64) @ T_4x4[:3, :3].T + T_4x4[:3, 3]).astype(np.float32)
 
 
+def _refs(items: list, i: int) -> int:
+  """Reference count of items[i], as seen from here (compared with _UNSHARED, measured the same
+  way, so whatever the interpreter adds for the call cancels out)."""
+  return sys.getrefcount(items[i])
+
+
+_UNSHARED = _refs([np.empty(0)], 0)   # an array only a list holds
+
+
 class LongTermMemory:
   """The last M label maps with their points (each in the LiDAR frame of its own scan) and poses.
 
   `push` stores a frame; once M frames are held, the oldest is dropped. `get(pose_t)` returns
   the stored points moved into the current frame by inv(P_t) @ P_k (oldest first), the same
-  float32 values as `transform_points` gives (points kept as float64 3 x N, so the product is
-  R @ X with one BLAS call, and handed back as column-major N x 3 arrays), read-only, as are
-  the labels (voxel_vote leaves work behind for instance_vote on the same arrays). M = 0 stores
-  nothing.
+  float32 values as `transform_points` gives (points kept as float32 3 x N; one compiled pass
+  per frame computes R @ X + t as BLAS does, see _fused_transform_ok, else one BLAS call and a
+  compiled shift and cast; handed back as column-major N x 3 arrays), read-only, as are the
+  labels. M = 0 stores nothing.
   Whether raw network labels or refined (voted) labels are pushed is the caller's choice.
   """
 
@@ -63,6 +73,7 @@ class LongTermMemory:
     self.M = int(M)
     self._frames: collections.deque = collections.deque(maxlen=max(self.M, 1))
     self._work = np.zeros(0, np.float64)
+    self._pool: list[np.ndarray] = []   # float32 output buffers of get(), reused once released
 
   def reset(self) -> None:
     """Forgets everything (call at each sequence start)."""
@@ -80,9 +91,22 @@ class LongTermMemory:
     if xyz_Nx3.ndim != 2 or xyz_Nx3.shape[1] != 3 or labels_N.shape != (xyz_Nx3.shape[0],):
       raise ValueError(f"LongTermMemory.push: points {xyz_Nx3.shape} and labels {labels_N.shape} do not match")
     labels_N = labels_N.copy()
-    labels_N.flags.writeable = False   # handed out by get(); see _rememberable
-    self._frames.append((np.ascontiguousarray(xyz_Nx3.T, np.float64), labels_N,
-                         np.asarray(pose_4x4, np.float64).copy()))
+    labels_N.flags.writeable = False   # handed out by get()
+    self._frames.append((np.ascontiguousarray(xyz_Nx3.T), labels_N, np.asarray(pose_4x4, np.float64).copy()))
+
+  def _buffer(self, size: int, taken: int) -> np.ndarray:
+    """A float32 buffer of >= size for get(): one no array handed out earlier still uses (its
+    only references are the pool's and this loop's; any view of it, however derived, holds one
+    more), else a new one. Reusing them saves the page faults of fresh memory (~3 ms per 1 M
+    points). `taken`: buffers this get() already used, at the front of the pool."""
+    for i in range(taken, len(self._pool)):
+      if self._pool[i].size >= size and _refs(self._pool, i) == _UNSHARED:
+        self._pool[taken], self._pool[i] = self._pool[i], self._pool[taken]
+        return self._pool[taken]
+    buf = np.empty(size, np.float32)
+    self._pool.insert(taken, buf)
+    del self._pool[2 * max(self.M, 1):]   # a bounded pool; dropped buffers die with their views
+    return buf
 
   def get(self, pose_t_4x4: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """(xyz list, labels list) of the stored frames, points moved into the frame of `pose_t`."""
@@ -90,20 +114,50 @@ class LongTermMemory:
     xyz_list, labels_list = [], []
     if not self._frames:
       return xyz_list, labels_list
+    fused = _fused_transform_ok()
     with _blas().limit(limits=1, user_api="blas"):  # a 3 x 3 product: a second thread only waits
       for xyz_3xN, labels, pose_k in self._frames:
         T = inv_t @ pose_k
+        R, t = np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3])
         n = xyz_3xN.shape[1]
-        if self._work.size < 3 * n:
-          self._work = np.empty(3 * n, np.float64)
-        work = self._work[:3 * n].reshape(3, n)
-        np.matmul(T[:3, :3], xyz_3xN, out=work)
-        np.add(work, T[:3, 3:], out=work)
-        xyz = work.astype(np.float32).T
+        out = self._buffer(3 * n, taken=len(xyz_list))[:3 * n].reshape(3, n)
+        if fused:
+          K.transform(R, t, xyz_3xN, out)
+        else:
+          if self._work.size < 3 * n:
+            self._work = np.empty(3 * n, np.float64)
+          work = self._work[:3 * n].reshape(3, n)
+          np.matmul(R, xyz_3xN.astype(np.float64), out=work)
+          K.shift_to_f32(work, t, out)
+        xyz = out.T
         xyz.flags.writeable = False
         xyz_list.append(xyz)
         labels_list.append(labels)
     return xyz_list, labels_list
+
+
+@functools.lru_cache(maxsize=1)
+def _fused_transform_ok() -> bool:
+  """Whether voting_kernels.transform gives BLAS's bits here: float64 R @ X (X float32) on a probe
+  of 6000 points and 4 rigid transforms, compared entry by entry before the float32 rounding
+  (a different FMA order, or no FMA, changes ~20-35 % of these entries), and after it with the
+  translation. OpenBLAS's dgemm computes fma(r2, x2, fma(r1, x1, r0 * x0)) on FMA machines
+  (checked on 900 k entries); elsewhere the memory keeps the BLAS product."""
+  rng = np.random.default_rng(0)
+  X = np.concatenate([rng.normal(scale=30, size=(3, 4000)), rng.uniform(-80, 80, size=(3, 2000))], axis=1)
+  X = np.ascontiguousarray(X.astype(np.float32))
+  with _blas().limit(limits=1, user_api="blas"):
+    for yaw, pitch in ((0.3, 0.01), (2.0, -0.02), (-1.2, 0.0), (3.1, 0.05)):
+      cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+      R = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]]) @ np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+      t = rng.normal(scale=20, size=3)
+      got64, got32 = np.empty(X.shape), np.empty(X.shape, np.float32)
+      K.transform(R, np.zeros(3), X, got64)
+      K.transform(R, t, X, got32)
+      want = transform_points(X.T, np.r_[np.c_[R, t], [[0, 0, 0, 1]]]).T
+      if not (np.array_equal(got64, R @ X.astype(np.float64)) and np.array_equal(got32, want)):
+        return False
+  return True
 
 
 def _check_lists(xyz_list: Sequence, labels_list: Sequence) -> None:
@@ -111,25 +165,17 @@ def _check_lists(xyz_list: Sequence, labels_list: Sequence) -> None:
     raise ValueError("voting: memory point and label lists differ in length")
 
 
-def _columns(xyz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-  """x, y, z of float32 points as contiguous 1-D arrays (free for column-major input)."""
-  a = np.asfortranarray(np.asarray(xyz, np.float32).reshape(-1, 3))
-  return a[:, 0], a[:, 1], a[:, 2]
+def _points(xyz) -> np.ndarray:
+  """float32 N x 3 points, any layout (no copy for float32 input)."""
+  return np.asarray(xyz, np.float32).reshape(-1, 3)
 
 
 def _int_labels(labels) -> np.ndarray:
+  """Labels as integers (floats truncated as astype(int64) does); booleans as uint8."""
   labels = np.asarray(labels).reshape(-1)
-  return labels if labels.dtype.kind in "iub" else labels.astype(np.int64)
-
-
-def _memory(xyz_list: Sequence, labels_list: Sequence):
-  """(columns, labels) per memory frame."""
-  for x, lab in zip(xyz_list, labels_list):
-    yield _columns(x), _int_labels(lab)
-
-
-def _voters(labels: np.ndarray) -> np.ndarray:
-  return (labels == STATIC) | (labels == MOVING)
+  if labels.dtype == np.bool_:
+    return labels.view(np.uint8)
+  return labels if labels.dtype.kind in "iu" else labels.astype(np.int64)
 
 
 def _grid_dims(voxel_size, crop_min, crop_max) -> np.ndarray:
@@ -139,82 +185,53 @@ def _grid_dims(voxel_size, crop_min, crop_max) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=16)
-def _grid_cached(voxel_size: tuple, crop_min: tuple, crop_max: tuple):
-  dims = _grid_dims(voxel_size, crop_min, crop_max)
-  n_vox = int(np.prod(dims))
-  kd = np.int32 if n_vox < 2**31 else np.int64
-  return (np.asarray(crop_min, np.float32), np.asarray(crop_max, np.float32),
-          np.asarray(voxel_size, np.float32), dims.astype(kd), n_vox)
+def _grid_cached(voxel_size: tuple, crop_min: tuple, crop_max: tuple) -> tuple:
+  f32 = [np.float32(v) for a in (crop_min, crop_max, voxel_size) for v in np.asarray(a, np.float32)]
+  return (*f32, *map(int, _grid_dims(voxel_size, crop_min, crop_max)))
 
 
-def _grid(voxel_size, crop_min, crop_max):
-  """(float32 crop min, max, voxel size; dims in the key dtype; number of voxels)."""
+def _grid(voxel_size, crop_min, crop_max) -> tuple:
+  """The voxel grid as the kernels take it: float32 crop min x 3, max x 3, voxel size x 3,
+  then the dims x 3 (Python ints)."""
   return _grid_cached(tuple(map(float, voxel_size)), tuple(map(float, crop_min)), tuple(map(float, crop_max)))
-
-
-def _inside_keys(cols, g, mask: np.ndarray | None = None, column: bool = False):
-  """(indices of the points inside the crop [and `mask`], their flat voxel keys[, their voxel
-  columns ix * ny + iy]).
-
-  float32 floor((p - crop_min) / voxel_size) per axis, clipped to the grid: the same arithmetic
-  for current and memory points, so they always agree.
-  """
-  lo, hi, vs, dims, _ = g
-  m = cols[0] >= lo[0]
-  for d in range(3):
-    if d:
-      m &= cols[d] >= lo[d]
-    m &= cols[d] < hi[d]
-  if mask is not None:
-    m &= mask
-  idx = np.flatnonzero(m)
-  k = []
-  for d in range(3):  # on whole columns (no gathers); fmax / fmin also tame outside points and NaN
-    q = cols[d] - lo[d]
-    q /= vs[d]
-    np.fmax(q, 0, out=q)
-    np.fmin(q, np.float32(dims[d] - 1), out=q)
-    k.append(q.astype(dims.dtype))  # >= 0, so truncation is the floor
-  col = k[0] * dims[1] + k[1]
-  keys = col * dims[2] + k[2]
-  return (idx, keys[idx], col[idx]) if column else (idx, keys[idx])
 
 
 def voxel_keys(xyz_Nx3: np.ndarray, voxel_size: Sequence[float], crop_min: Sequence[float],
                crop_max: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-  """(int64 flat voxel key [N], -1 outside; inside-crop mask [N]); the crop is [min, max)."""
-  cols = _columns(xyz_Nx3)
-  idx, k = _inside_keys(cols, _grid(voxel_size, crop_min, crop_max))
-  keys = np.full(cols[0].size, -1, np.int64)
-  keys[idx] = k
+  """(int64 flat voxel key [N], -1 outside; inside-crop mask [N]); the crop is [min, max).
+
+  float32 floor((p - crop_min) / voxel_size) per axis, clipped to the grid: the same arithmetic
+  for current and memory points, so they always agree.
+  """
+  xyz = _points(xyz_Nx3)
+  keys = np.empty(xyz.shape[0], np.int64)
+  K.voxel_keys(xyz, _grid(voxel_size, crop_min, crop_max), keys)
   return keys, keys >= 0
 
 
-_DENSE_LIMIT = 1 << 26  # voxel grids up to 64 M cells use a dense key -> point table
+_DENSE_LIMIT = 1 << 26  # voxel grids up to 64 M cells use a dense key -> slot table
+_TABLE_MIN = 1 << 12    # else: a hash table of at least this many cells, >= 2 cells per voxel
 _local = threading.local()
 
 
-def _slot_table(n_vox: int) -> np.ndarray:
-  """A per-thread int32 table of n_vox cells, all -1 (callers restore every cell they set)."""
-  tbl = getattr(_local, "table", None)
-  if tbl is None or tbl.size != n_vox:
-    tbl = _local.table = np.full(n_vox, -1, np.int32)
-  return tbl
-
-
-def _rememberable(xyz_list: Sequence, labels_list: Sequence) -> bool:
-  """Whether voxel_vote may leave the memory's voxel columns for instance_vote: only for arrays
-  that cannot change in between (read-only, as LongTermMemory.get hands them out)."""
-  return all(isinstance(a, np.ndarray) and not a.flags.writeable for a in (*xyz_list, *labels_list))
-
-
-def _remembered(xyz_list: Sequence, labels_list: Sequence):
-  """(grid, [(idx, col)] per memory frame) left by voxel_vote for these very arrays, or None."""
-  got = getattr(_local, "columns", None)
-  if got is None or len(got[1]) != len(xyz_list) or len(got[2]) != len(labels_list):
-    return None
-  same = all(a is b for a, b in zip(got[1], xyz_list)) and all(a is b for a, b in zip(got[2], labels_list))
-  return (got[0], got[3]) if same and _rememberable(xyz_list, labels_list) else None
+def _workspace(n: int, n_vox: int) -> dict:
+  """Per-thread work arrays of voxel_vote, kept between calls (fresh memory costs page faults):
+  the dense key -> slot table (n_vox cells, all -1 between calls) or the hash table (its size
+  `hash_size` follows the voxel counts of the last frames), and arrays for n points."""
+  ws = getattr(_local, "voxel", None)
+  dense = n_vox <= _DENSE_LIMIT
+  size = 0 if dense else max(getattr(_local, "hash_size", 0), _TABLE_MIN)
+  cap = n if dense else size // 2                        # the most slots
+  if ws is None or ws["tbl"].size != (n_vox if dense else 0) or ws["hkeys"].size != max(size, 1):
+    ws = _local.voxel = dict(tbl=np.full(n_vox if dense else 0, -1, np.int32),
+                             hkeys=np.full(max(size, 1), -1, np.int64), hslot=np.empty(max(size, 1), np.int32),
+                             slot_N=np.empty(0, np.int32), dec_N=np.empty(0, np.int8), keys_N=np.empty(0, np.int64),
+                             where_S=np.empty(0, np.int64), counts=np.empty((4, 0), np.int32))
+  if ws["slot_N"].size < n:
+    ws.update(slot_N=np.empty(n, np.int32), dec_N=np.empty(n, np.int8), keys_N=np.empty(n, np.int64))
+  if ws["where_S"].size != cap and (not dense or ws["where_S"].size < cap):
+    ws.update(where_S=np.empty(cap, np.int64), counts=np.empty((4, 2 * cap), np.int32))
+  return ws
 
 
 def voxel_vote(cur_xyz_Nx3: np.ndarray, cur_labels_N: np.ndarray, mem_xyz_list: Sequence[np.ndarray],
@@ -227,56 +244,53 @@ def voxel_vote(cur_xyz_Nx3: np.ndarray, cur_labels_N: np.ndarray, mem_xyz_list: 
   and at least one vote takes the majority (moving only when moving votes > static votes, so
   ties go to static), and all current points in it take that label (label-0 points included).
   Current points in voxels with no vote and points outside the crop keep their label. Memory
-  points only matter in voxels that hold a current point. Vectorised: each current voxel is
-  named by one of its points through a key -> point table (a cached dense table; np.unique and
-  searchsorted for grids over 64 M cells); memory votes are looked up frame by frame and counted
-  with bincount.
+  points only matter in voxels that hold a current point. Compiled: one pass over the current
+  points gives each of their voxels a slot in a key -> slot table (a cached dense table; a
+  hash table for grids over 64 M cells, doubled when full) and counts their votes, one pass
+  per memory frame looks its voters up and counts them.
   """
   cur_labels_N = np.asarray(cur_labels_N)
   out_N = cur_labels_N.copy()
   g = _grid(voxel_size, crop_min, crop_max)
-  cur_idx, cur_keys = _inside_keys(_columns(cur_xyz_Nx3), g)
-  n_in = cur_idx.size
-  if n_in == 0:
+  n_vox = g[9] * g[10] * g[11]
+  xyz = _points(cur_xyz_Nx3)
+  lab = _int_labels(cur_labels_N)
+  n = xyz.shape[0]
+  if n == 0:
     return out_N
-  _check_lists(mem_xyz_list, mem_labels_list)
-  lab = _int_labels(cur_labels_N[cur_idx])
-  dense = g[4] <= _DENSE_LIMIT
-  if dense:
-    tbl = _slot_table(g[4])
-    tbl[cur_keys] = np.arange(n_in, dtype=np.int32)
-    rep = tbl[cur_keys]               # a point of the voxel names it (whichever: all agree)
-    n_slots = n_in
-  else:
-    uniq, rep = np.unique(cur_keys, return_inverse=True)
-    n_slots = uniq.size
-  remember = _rememberable(mem_xyz_list, mem_labels_list)
-  columns = []
+  n_mem = max([np.size(x) // 3 for x in mem_xyz_list] + [n])   # the longest point set
+  n_slots = 0
+  while True:
+    ws = _workspace(n_mem, n_vox)
+    tbl, hkeys, hslot, where_S, counts = ws["tbl"], ws["hkeys"], ws["hslot"], ws["where_S"], ws["counts"]
+    keys_N = ws["keys_N"]
+    K.voxel_keys(xyz, g, keys_N[:n])
+    n_slots = K.current_slots(keys_N[:n], lab, tbl, hkeys, hslot, where_S, ws["slot_N"], counts)
+    if n_slots >= 0:
+      break
+    hkeys.fill(-1)
+    _local.hash_size = 2 * hkeys.size         # more voxels than half the hash table: a larger one
   try:
-    # One bincount: code (slot + 1) * 2 + moving; code 0 or 1: no vote.
-    codes = [np.where(_voters(lab), (rep + 1) * 2 + (lab == MOVING), 0)]
-    for cols, mlab in _memory(mem_xyz_list, mem_labels_list):
-      idx, keys, col = _inside_keys(cols, g, _voters(mlab), column=True)
-      if remember:
-        columns.append((idx, col))
-      if dense:
-        pos = tbl[keys]
+    if not tbl.size:                          # next time: 2 to 8 cells per voxel
+      _local.hash_size = max(_TABLE_MIN, 1 << int(3 * n_slots).bit_length()) \
+          if 16 * n_slots < hkeys.size else hkeys.size
+    if n_slots == 0:
+      return out_N
+    _check_lists(mem_xyz_list, mem_labels_list)
+    for x, mlab in zip(mem_xyz_list, mem_labels_list):
+      x, mlab = _points(x), _int_labels(mlab)
+      keys = keys_N[:x.shape[0]]
+      K.voter_keys(x, mlab, g, keys)
+      if tbl.size:
+        K.count_dense(keys, mlab, tbl, counts)
       else:
-        pos = np.minimum(np.searchsorted(uniq, keys), n_slots - 1)
-        pos[uniq[pos] != keys] = -1
-      pos += 1
-      pos *= 2
-      pos += mlab[idx] == MOVING
-      codes.append(pos)
+        K.count_hash(keys, mlab, hkeys, hslot, counts)
+    dec_N = ws["dec_N"][:n]
+    K.voxel_decisions(ws["slot_N"][:n], counts, dec_N)
+    np.copyto(out_N.reshape(-1), dec_N, casting="unsafe", where=dec_N > 0)
+    return out_N
   finally:
-    if dense:
-      tbl[cur_keys] = -1
-  _local.columns = (g, list(mem_xyz_list), list(mem_labels_list), columns) if remember else None
-  counts = np.bincount(np.concatenate(codes), minlength=2 * (n_slots + 1)).reshape(-1, 2)[1:]
-  mov, total = counts[rep, 1], counts[rep, 0] + counts[rep, 1]
-  voted = total > 0
-  out_N[cur_idx[voted]] = np.where(2 * mov[voted] > total[voted], MOVING, STATIC).astype(out_N.dtype)
-  return out_N
+    (tbl if tbl.size else hkeys)[where_S[:max(n_slots, 0)]] = -1   # the table empty again
 
 
 def instance_vote(cur_xyz_Nx3: np.ndarray, cur_labels_N: np.ndarray, movable_N: np.ndarray,
@@ -305,33 +319,22 @@ def instance_vote(cur_xyz_Nx3: np.ndarray, cur_labels_N: np.ndarray, movable_N: 
   cand = np.flatnonzero(np.asarray(movable_N) == 2)
   if cand.size <= min_cluster_points or cand.size < min_samples:
     return out_N
-  cols = _columns(cur_xyz_Nx3)
-  pts = np.stack([c[cand] for c in cols], axis=1)
+  xyz = _points(cur_xyz_Nx3)
+  pts = xyz[cand]
   cluster = dbscan_labels(pts, eps, min_samples)
-  ids, counts = np.unique(cluster[cluster >= 0], return_counts=True)
-  ids = ids[counts > min_cluster_points]
-  if ids.size == 0:
+  keep = np.bincount(cluster + 1)[1:] > min_cluster_points   # per cluster number
+  if not keep.any():
     return out_N
   _check_lists(mem_xyz_list, mem_labels_list)
-  order = np.argsort(cluster, kind="stable")
-  sorted_ = cluster[order]
-  members = [order[a:b] for a, b in zip(np.searchsorted(sorted_, ids, "left"),
-                                         np.searchsorted(sorted_, ids, "right"))]  # into cand
-  lo = np.stack([pts[m].min(axis=0) for m in members]).astype(np.float64)
-  hi = np.stack([pts[m].max(axis=0) for m in members]).astype(np.float64)
+  kept = np.cumsum(keep) - 1                                   # cluster number -> box
+  box_P = np.where(cluster >= 0, np.where(keep[cluster], kept[cluster], -1), -1)
+  lo, hi = K.cluster_bounds(pts, box_P, int(kept[-1]) + 1)
   lo[:, 2] += bottom_raise
-  count_N = _int_labels(count_N)
-  votes = None
-  known = _remembered(mem_xyz_list, mem_labels_list)
-  if known is not None:   # the memory's voxel columns from voxel_vote: no pass over its points
-    g, columns = known
-    cur = (cols, count_N, *_inside_keys(cols, g, _voters(count_N), column=True)[::2])
-    votes = box_votes_columns(lo, hi, g, [cur] + [(c, lab, i, col) for (c, lab), (i, col) in
-                                                  zip(_memory(mem_xyz_list, mem_labels_list), columns)])
-  if votes is None:
-    votes = box_votes(lo, hi, [(cols, count_N), *_memory(mem_xyz_list, mem_labels_list)])
-  moving, static = votes
-  for m, mv, st in zip(members, moving, static):
-    if mv + st:
-      out_N[cand[m]] = MOVING if 2 * mv > st else STATIC
+  sets = [(xyz, _int_labels(count_N))] + [(_points(x), _int_labels(lab)) for x, lab in
+                                          zip(mem_xyz_list, mem_labels_list)]
+  moving, static = box_votes(lo, hi, sets)
+  value = np.where(moving + static > 0, np.where(2 * moving > static, MOVING, STATIC), 0)[box_P]
+  value[box_P < 0] = 0
+  hit = value > 0
+  out_N.reshape(-1)[cand[hit]] = value[hit].astype(out_N.dtype)
   return out_N
