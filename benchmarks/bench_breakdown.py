@@ -365,7 +365,7 @@ def micro(points: int, convs: bool = True) -> None:
   from streammos_jax.model import projections as pj
   rng = np.random.default_rng(0)
   print(f"\nmicro-benchmarks (ms, min of 7; 'xla_default' / 'eigen' = config.cpu_library):")
-  shapes = ((4, 128, 32, 32, 3), (4, 64, 64, 64, 3), (1, 256, 320, 64, 3), (1, 512, 192, 32, 1))
+  shapes = ((4, 128, 32, 32, 3), (4, 64, 64, 64, 3), (1, 256, 320, 64, 3), (1, 512, 192, 32, 1), (4, 256, 96, 32, 1))
   for b, hw, ci, co, ks in shapes if convs else ():
     x = jnp.asarray(rng.normal(size=(b, hw, hw, ci)), jnp.float32)
     k = jnp.asarray(rng.normal(size=(ks, ks, ci, co)) / np.sqrt(ks * ks * ci), jnp.float32)
@@ -382,6 +382,11 @@ def micro(points: int, convs: bool = True) -> None:
     extra = ""
     if ks == 3 and b == 4:
       extra = f"; dW as 9 per-tap dots (eigen) {_jit_ms(_dw_taps, x, k, g):.1f}"
+    if ks == 1:   # the model's 1x1 convolutions: model/conv_grad.py (gradients as dots)
+      from streammos_jax.model.conv_grad import conv1x1
+      t_dw = _jit_ms(lambda x_, k_, g_: jax.vjp(lambda kk: conv1x1(x_, kk), k_)[1](g_)[0], x, k, g)
+      t_dx = _jit_ms(lambda x_, k_, g_: jax.vjp(lambda xx: conv1x1(xx, k_), x_)[1](g_)[0], x, k, g)
+      extra = f"; conv_grad.conv1x1 (eigen): dW {t_dw:.1f} ({gf / t_dw * 1e3:.0f}), dX {t_dx:.1f} ({gf / t_dx * 1e3:.0f})"
     print(f"  conv {ks}x{ks} B{b} {hw}^2 x {ci} -> {co}: " + " | ".join(row) + extra)
   for h, w, ch in ((64, 64, 32), (128, 128, 32), (256, 256, 32), (32, 1024, 32)):
     gr = jnp.asarray(rng.normal(size=(1, h, w, ch)), jnp.float32)

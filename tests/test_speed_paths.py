@@ -149,3 +149,40 @@ def test_compiler_options_by_backend():
   x, k = jnp.ones((1, 8, 8, 4)), jnp.ones((3, 3, 4, 4))
   hlo = jax.jit(f, compiler_options=opts).lower(x, k).compile().as_text()
   assert "convolution(" in hlo and "__ynn_fusion" not in hlo
+
+
+def test_1x1_convolution_gradients_equal_xla():
+  """The CPU custom VJP of 1x1 convolutions (model/conv_grad.py) against XLA's gradients."""
+  from streammos_jax.model.blocks import DownSample
+  from streammos_jax.model.conv_grad import conv1x1, conv_general_dilated
+  rng = np.random.default_rng(3)
+  x = jnp.asarray(rng.standard_normal((2, 16, 12, 24)), jnp.float32)
+  k = jnp.asarray(rng.standard_normal((1, 1, 24, 8)) * 0.2, jnp.float32)
+  g = jnp.asarray(rng.standard_normal((2, 16, 12, 8)), jnp.float32)
+  xla = lambda x_, k_: jax.lax.conv_general_dilated(x_, k_, (1, 1), ((0, 0), (0, 0)),
+                                                    dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  np.testing.assert_array_equal(np.asarray(conv1x1(x, k)), np.asarray(xla(x, k)))   # forward: XLA's
+  ours = jax.vjp(conv1x1, x, k)[1](g)
+  ref = jax.vjp(xla, x, k)[1](g)
+  for a, b in zip(ours, ref):
+    assert _rel(a, b) < 1e-5
+  hlo = jax.jit(lambda x_, k_: jax.vjp(conv1x1, x_, k_)[1](g)).lower(x, k).as_text()
+  assert "convolution" not in hlo and "dot_general" in hlo      # the gradient is dots
+  # Only 1x1, stride-1, unpadded NHWC convolutions take the custom path.
+  k3 = jnp.asarray(rng.standard_normal((3, 3, 24, 8)), jnp.float32)
+  a = conv_general_dilated(x, k3, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  b = jax.lax.conv_general_dilated(x, k3, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  # Through the model's block: DownSample's gradients equal a plain-XLA DownSample's.
+  mod = DownSample(8, 2)
+  v = mod.init(jax.random.PRNGKey(0), x, False)
+  loss = lambda p, x_: jnp.sum(jnp.sin(mod.apply({**v, "params": p}, x_, False)))
+  g_ours = jax.grad(loss, argnums=(0, 1))(v["params"], x)
+  import streammos_jax.model.conv_grad as cg
+  orig, cg.conv1x1 = cg.conv1x1, lambda x_, k_: xla(x_, k_)
+  try:
+    g_ref = jax.grad(loss, argnums=(0, 1))(v["params"], x)
+  finally:
+    cg.conv1x1 = orig
+  for a, b in zip(jax.tree_util.tree_leaves(g_ours), jax.tree_util.tree_leaves(g_ref)):
+    assert _rel(a, b) < 1e-5

@@ -12,6 +12,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from streammos_jax.model.conv_grad import conv_general_dilated
+
 
 def batch_norm(train: bool, name: Optional[str] = None) -> nn.BatchNorm:
   return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
@@ -21,7 +23,7 @@ def conv(features: int, kernel: Tuple[int, int] = (3, 3), stride: int = 1,
          name: Optional[str] = None) -> nn.Conv:
   pad = ((kernel[0] // 2, kernel[0] // 2), (kernel[1] // 2, kernel[1] // 2))
   return nn.Conv(features, kernel, strides=(stride, stride), padding=pad, use_bias=False,
-                 name=name)
+                 name=name, conv_general_dilated=conv_general_dilated)
 
 
 class ConvBNReLU(nn.Module):
