@@ -33,10 +33,20 @@ def _flat(tree, prefix: str) -> dict:
           for path, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
+def paper_window(cfg, golden, k: str) -> dict:
+  """Our window of golden step `k` ('s0' / 's1'): 3 frames of 20,000 points, 19,500 real."""
+  from streammos_jax.data.features import point_coords, point_features
+  raw = golden[f"{k}/in/raw_points_xyzi"]
+  feats = point_features(raw[:, :3], raw[:, 3], cfg.grid).reshape(3, -1, 7)
+  coords = point_coords(raw[:, :3], cfg.grid, cfg.sensor).reshape(3, -1, 4)
+  valid = np.zeros(feats.shape[:2], bool)
+  valid[:, :19_500] = True
+  return {"feats_BxFxPx7": feats[None], "valid_BxFxP": valid[None], "coords_BxFxPx4": coords[None]}
+
+
 def paper(out: dict) -> None:
   from configs import streammos_v
   from streammos_jax.convert_torch import convert, load_state_dict
-  from streammos_jax.data.features import point_coords, point_features
   from streammos_jax.model import streammos as model
   cfg = streammos_v.get_config()
   golden = np.load(os.path.join(REF, "golden_stage1.npz"))
@@ -44,13 +54,7 @@ def paper(out: dict) -> None:
   step = jax.jit(lambda v, m, w: model.stream_step(cfg, v["params"], v["batch_stats"], m, w, False))
   memory = model.initial_memory(variables["params"], cfg, 1)
   for k in ("s0", "s1"):
-    raw = golden[f"{k}/in/raw_points_xyzi"]
-    feats = point_features(raw[:, :3], raw[:, 3], cfg.grid).reshape(3, -1, 7)
-    coords = point_coords(raw[:, :3], cfg.grid, cfg.sensor).reshape(3, -1, 4)
-    valid = np.zeros(feats.shape[:2], bool)
-    valid[:, :19_500] = True
-    o, memory, _ = step(variables, memory, {"feats_BxFxPx7": feats[None], "valid_BxFxP": valid[None],
-                                            "coords_BxFxPx4": coords[None]})
+    o, memory, _ = step(variables, memory, paper_window(cfg, golden, k))
     out[f"paper/{k}/motion"] = np.asarray(o["motion_BxPx3"])[0, :19_500]
     out[f"paper/{k}/memory"] = np.asarray(memory)[0, 1536:1792]
 

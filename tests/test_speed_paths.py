@@ -56,19 +56,11 @@ def _stream(cfg, variables, windows, library: str):
 def test_paper_network_unchanged_on_the_authors_weights(golden, library):
   from configs import streammos_v
   from streammos_jax.convert_torch import convert, load_state_dict
-  from streammos_jax.data.features import point_coords, point_features
+  from record_speed_golden import paper_window
   cfg = streammos_v.get_config()
   ref = np.load(os.path.join(REF, "golden_stage1.npz"))
   variables, _ = convert(load_state_dict(os.path.join(REF, "state_dict_stage1.npz")), cfg, stage=1)
-  windows = []
-  for k in ("s0", "s1"):
-    raw = ref[f"{k}/in/raw_points_xyzi"]
-    feats = point_features(raw[:, :3], raw[:, 3], cfg.grid).reshape(3, -1, 7)
-    coords = point_coords(raw[:, :3], cfg.grid, cfg.sensor).reshape(3, -1, 4)
-    valid = np.zeros(feats.shape[:2], bool)
-    valid[:, :19_500] = True
-    windows.append({"feats_BxFxPx7": feats[None], "valid_BxFxP": valid[None],
-                    "coords_BxFxPx4": coords[None]})
+  windows = [paper_window(cfg, ref, k) for k in ("s0", "s1")]
   for k, (o, mem) in zip(("s0", "s1"), _stream(cfg, variables, windows, library)):
     motion = o["motion_BxPx3"][0, :19_500]
     assert _rel(motion, golden[f"paper/{k}/motion"]) < TOL, k
