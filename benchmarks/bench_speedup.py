@@ -149,13 +149,10 @@ def main() -> None:
     for name, what, t, diff, same in rows:
       for part, label in (("net", "network"), ("host", "host data layer")):
         b, f = t["before", part], t["after", part]
+        tail = f"{diff:.1e} | {'yes' if same else 'NO'}" if part == "net" else " |"
         print(f"| {name} | {what} | {label} | {1e3 * min(b):.1f} / {1e3 * statistics.median(b):.1f} | "
               f"{1e3 * min(f):.1f} / {1e3 * statistics.median(f):.1f} | {min(b) / min(f):.2f}x / "
-              f"{statistics.median(b) / statistics.median(f):.2f}x | "
-              f"{diff:.1e} | {'yes' if same else 'NO'} |" if part == "net" else
-              f"| {name} | {what} | {label} | {1e3 * min(b):.1f} / {1e3 * statistics.median(b):.1f} | "
-              f"{1e3 * min(f):.1f} / {1e3 * statistics.median(f):.1f} | {min(b) / min(f):.2f}x / "
-              f"{statistics.median(b) / statistics.median(f):.2f}x | | |")
+              f"{statistics.median(b) / statistics.median(f):.2f}x | {tail} |")
     print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
   finally:
     shutil.rmtree(tmp, ignore_errors=True)

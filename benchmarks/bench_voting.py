@@ -34,28 +34,13 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(
 import numpy as np  # noqa: E402
 
 import reference_voting  # noqa: E402
+from helpers import fake_predictions  # noqa: E402
 from configs import small, streammos_v  # noqa: E402
 from streammos_jax.data import kitti_io, label_maps  # noqa: E402
 from streammos_jax.evaluation import voting  # noqa: E402
 
 REAL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared", "data",
                     "semantickitti-mini")
-
-
-def _predictions(xyz, raw_labels, cfg, rng, blobs: int):
-  lo, hi = np.float32(cfg.grid.crop_min), np.float32(cfg.grid.crop_max)
-  seen = np.all((xyz >= lo) & (xyz < hi), axis=1) & (rng.random(len(xyz)) > 0.02)
-  raw, mov = label_maps.mos_lut(raw_labels), label_maps.movable_lut(raw_labels)
-  raw[raw == 0] = rng.integers(1, 3, size=int((raw == 0).sum()))
-  mov[mov == 0] = 1
-  for lab in (raw, mov):
-    flip = rng.random(len(xyz)) < 0.03
-    lab[flip] = 3 - lab[flip]
-  for _ in range(blobs):
-    near = np.linalg.norm(xyz - xyz[rng.integers(len(xyz))], axis=1) < rng.uniform(0.5, 2.0)
-    mov[near], raw[near] = 2, rng.integers(1, 3)
-  raw[~seen], mov[~seen] = 0, 0
-  return raw, mov
 
 
 def _frames(root, seq, n, cfg, blobs):
@@ -66,7 +51,8 @@ def _frames(root, seq, n, cfg, blobs):
   for t in range(n):
     xyz = kitti_io.read_scan(kitti_io.scan_path(sd, t))[:, :3]
     rl = kitti_io.read_labels(kitti_io.label_path(sd, t), len(xyz))
-    out.append((t, xyz, *_predictions(xyz, rl, cfg, rng, blobs), poses[t]))
+    out.append((t, xyz, *fake_predictions(xyz, label_maps.mos_lut(rl), label_maps.movable_lut(rl), cfg.grid,
+                                           rng, blobs), poses[t]))
   return out
 
 

@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import numpy as np
+
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -29,3 +31,21 @@ def run_cli(args: list[str], env_extra: dict | None = None, timeout: int = 300) 
   env = dict(os.environ, PYTHONPATH=REPO_ROOT, **(env_extra or {}))
   return subprocess.run([sys.executable, *args], cwd=REPO_ROOT, env=env, capture_output=True, text=True,
                         timeout=timeout)
+
+
+def fake_predictions(xyz, truth, movable, crop, rng, blobs=0):
+  """Network-like labels from the truth: 3 % flips, unknown points voted at random, 0 outside the
+  crop (or 2 % dropped), and `blobs` random extra movable clusters."""
+  lo, hi = np.float32(crop["crop_min"]), np.float32(crop["crop_max"])
+  seen = np.all((xyz >= lo) & (xyz < hi), axis=1) & (rng.random(len(xyz)) > 0.02)
+  raw, mov = truth.astype(np.int32), movable.astype(np.int32)
+  raw[raw == 0] = rng.integers(1, 3, size=int((raw == 0).sum()))
+  mov[mov == 0] = 1
+  for lab in (raw, mov):
+    flip = rng.random(len(xyz)) < 0.03
+    lab[flip] = 3 - lab[flip]
+  for _ in range(blobs):
+    near = np.linalg.norm(xyz - xyz[rng.integers(len(xyz))], axis=1) < rng.uniform(0.5, 2.0)
+    mov[near], raw[near] = 2, rng.integers(1, 3)
+  raw[~seen], mov[~seen] = 0, 0
+  return raw, mov

@@ -17,30 +17,13 @@ import reference_voting as ref  # noqa: E402
 from conftest import REPO_ROOT, sample_root  # noqa: E402
 
 from streammos_jax.data import kitti_io, label_maps  # noqa: E402
+from helpers import fake_predictions  # noqa: E402
 from streammos_jax.evaluation import voting  # noqa: E402
 from streammos_jax.evaluation.dbscan import dbscan_labels  # noqa: E402
 
 PAPER = dict(voxel_size=(100.0 / 512, 100.0 / 512, 0.2), crop_min=(-50.0, -50.0, -4.0), crop_max=(50.0, 50.0, 2.0))
 SMALL = dict(voxel_size=(0.5, 0.5, 0.2), crop_min=(-32.0, -32.0, -4.0), crop_max=(32.0, 32.0, 2.0))
 MINI = os.path.join(REPO_ROOT, "..", "shared", "data", "semantickitti-mini")
-
-
-def fake_predictions(xyz, truth, movable, crop, rng, blobs=0):
-  """Network-like labels from the truth: 3 % flips, unknown points voted at random, 0 outside the
-  crop (or 2 % dropped), and `blobs` random extra movable clusters."""
-  lo, hi = np.float32(crop["crop_min"]), np.float32(crop["crop_max"])
-  seen = np.all((xyz >= lo) & (xyz < hi), axis=1) & (rng.random(len(xyz)) > 0.02)
-  raw, mov = truth.astype(np.int32), movable.astype(np.int32)
-  raw[raw == 0] = rng.integers(1, 3, size=int((raw == 0).sum()))
-  mov[mov == 0] = 1
-  for lab in (raw, mov):
-    flip = rng.random(len(xyz)) < 0.03
-    lab[flip] = 3 - lab[flip]
-  for _ in range(blobs):
-    near = np.linalg.norm(xyz - xyz[rng.integers(len(xyz))], axis=1) < rng.uniform(0.5, 2.0)
-    mov[near], raw[near] = 2, rng.integers(1, 3)
-  raw[~seen], mov[~seen] = 0, 0
-  return raw, mov
 
 
 def assert_stream_identical(frames, crop, M=8, stores="raw"):

@@ -7,7 +7,6 @@ import resource
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
@@ -19,7 +18,7 @@ from streammos_jax.training import optim
 from streammos_jax.training.logging_utils import MetricWriter
 from streammos_jax.training.train_step import (create_state, data_mesh, jit_train_step, make_train_step,
                                                put_batch, stage_config)
-from streammos_jax.training.warm_start import WarmStartError, warm_start
+from streammos_jax.training.warm_start import WarmStartError, merge_leaves, warm_start
 from streammos_jax.xla_options import compiler_options
 
 
@@ -43,16 +42,12 @@ def load_stage1_into(state, workdir: str):
                         f"`python train.py --stage 1 --workdir {workdir}` first") from None
   raw, _ = ckpt_lib.restore_raw(step_dir)
 
-  def merge(new, old, path=""):
-    if isinstance(new, dict):
-      return {k: (merge(v, old[k], f"{path}/{k}") if k in old else v) for k, v in new.items()}
-    if tuple(np.shape(old)) != tuple(new.shape):
-      raise TrainingError(f"{step_dir}: stage-1 parameter {path} has shape {np.shape(old)}, the config "
-                          f"wants {tuple(new.shape)} (checkpoint from another config?)")
-    return jnp.asarray(old, new.dtype)
+  def mismatch(path: str, old, new):
+    raise TrainingError(f"{step_dir}: stage-1 parameter {path} has shape {np.shape(old)}, the config "
+                        f"wants {tuple(new.shape)} (checkpoint from another config?)")
 
-  params = merge(jax.device_get(state.params), raw["params"])
-  batch_stats = merge(jax.device_get(state.batch_stats), raw.get("batch_stats", {}))
+  params = merge_leaves(jax.device_get(state.params), raw["params"], mismatch)
+  batch_stats = merge_leaves(jax.device_get(state.batch_stats), raw.get("batch_stats", {}), mismatch)
   return state.replace(params=params, batch_stats=batch_stats), step_dir
 
 

@@ -31,6 +31,25 @@ def _resize_tokens(old_TxC: np.ndarray, new_shape: tuple) -> jnp.ndarray:
   return jax.image.resize(grid, (big, big, grid.shape[-1]), "linear").reshape(new_shape)
 
 
+def merge_leaves(new, old, mismatch, path: str = "", counts: dict | None = None):
+  """`new` (a tree of arrays) with every leaf of `old` at the same path copied in.
+
+  Leaves `old` lacks stay as in `new`; a leaf of another shape becomes `mismatch(path, old_leaf,
+  new_leaf)` (which may raise). `counts` tallies 'copied' and 'kept' leaves.
+  """
+  counts = {} if counts is None else counts
+  if isinstance(new, dict):
+    return {k: merge_leaves(v, old.get(k) if isinstance(old, dict) else None, mismatch, f"{path}/{k}", counts)
+            for k, v in new.items()}
+  if old is None:
+    counts["kept"] = counts.get("kept", 0) + 1
+    return new
+  if tuple(np.shape(old)) != tuple(new.shape):
+    return mismatch(path, old, new)
+  counts["copied"] = counts.get("copied", 0) + 1
+  return jnp.asarray(old, new.dtype)
+
+
 def warm_start(state, source: str):
   """`state` with every leaf of `source`'s stage-1 best (else latest) checkpoint copied in.
 
@@ -46,23 +65,16 @@ def warm_start(state, source: str):
   raw, _ = ckpt_lib.restore_raw(step_dir)
   counts = {"copied": 0, "resized": 0, "kept": 0}
 
-  def merge(new, old, path: str):
-    if isinstance(new, dict):
-      return {k: merge(v, old.get(k) if isinstance(old, dict) else None, f"{path}/{k}") for k, v in new.items()}
-    if old is None:
-      counts["kept"] += 1
-      return new
-    if tuple(np.shape(old)) == tuple(new.shape):
-      counts["copied"] += 1
-      return jnp.asarray(old, new.dtype)
+  def mismatch(path: str, old, new):
     if path.endswith("memory_embedding"):
       counts["resized"] += 1
       return _resize_tokens(np.asarray(old), tuple(new.shape)).astype(new.dtype)
     raise WarmStartError(f"{step_dir}: {path} has shape {np.shape(old)}, this config wants "
                          f"{tuple(new.shape)}: train.init_from must be a run of the same network")
 
-  params = merge(jax.device_get(state.params), raw["params"], "params")
-  batch_stats = merge(jax.device_get(state.batch_stats), raw.get("batch_stats", {}), "batch_stats")
+  params = merge_leaves(jax.device_get(state.params), raw["params"], mismatch, "params", counts)
+  batch_stats = merge_leaves(jax.device_get(state.batch_stats), raw.get("batch_stats", {}), mismatch,
+                             "batch_stats", counts)
   line = (f"stage 1 starts from {step_dir}: {counts['copied']} leaves copied, {counts['resized']} "
           f"resized (memory embedding), {counts['kept']} initialised here")
   return state.replace(params=params, batch_stats=batch_stats), line
