@@ -382,11 +382,12 @@ def micro(points: int, convs: bool = True) -> None:
     extra = ""
     if ks == 3 and b == 4:
       extra = f"; dW as 9 per-tap dots (eigen) {_jit_ms(_dw_taps, x, k, g):.1f}"
-    if ks == 1:   # the model's 1x1 convolutions: model/conv_grad.py (gradients as dots)
-      from streammos_jax.model.conv_grad import conv1x1
-      t_dw = _jit_ms(lambda x_, k_, g_: jax.vjp(lambda kk: conv1x1(x_, kk), k_)[1](g_)[0], x, k, g)
-      t_dx = _jit_ms(lambda x_, k_, g_: jax.vjp(lambda xx: conv1x1(xx, k_), x_)[1](g_)[0], x, k, g)
-      extra = f"; conv_grad.conv1x1 (eigen): dW {t_dw:.1f} ({gf / t_dw * 1e3:.0f}), dX {t_dx:.1f} ({gf / t_dx * 1e3:.0f})"
+    # The model's gradients: model/conv_grad.py (dW kernel; 1x1 dX as a dot; docs/SPEED.md section 5)
+    from streammos_jax.model.conv_grad import conv2d
+    pads = ((ks // 2, ks // 2), (ks // 2, ks // 2))
+    t_dw = _jit_ms(lambda x_, k_, g_: jax.vjp(lambda kk: conv2d(x_, kk, 1, pads), k_)[1](g_)[0], x, k, g)
+    t_dx = _jit_ms(lambda x_, k_, g_: jax.vjp(lambda xx: conv2d(xx, k_, 1, pads), x_)[1](g_)[0], x, k, g)
+    extra += f"; conv_grad (eigen): dW {t_dw:.1f} ({gf / t_dw * 1e3:.0f}), dX {t_dx:.1f} ({gf / t_dx * 1e3:.0f})"
     print(f"  conv {ks}x{ks} B{b} {hw}^2 x {ci} -> {co}: " + " | ".join(row) + extra)
   for h, w, ch in ((64, 64, 32), (128, 128, 32), (256, 256, 32), (32, 1024, 32)):
     gr = jnp.asarray(rng.normal(size=(1, h, w, ch)), jnp.float32)

@@ -42,6 +42,7 @@ import numpy as np  # noqa: E402
 
 from configs import small, streammos_v  # noqa: E402
 from streammos_jax import cli  # noqa: E402
+from streammos_jax.xla_options import compiler_options  # noqa: E402
 from streammos_jax.data.dataset import SemanticKittiSequences  # noqa: E402
 from streammos_jax.data.loader import TrainLoader  # noqa: E402
 from streammos_jax.model.dummy import random_window  # noqa: E402
@@ -55,7 +56,7 @@ def _step_fn(config):
   sched = optim.lr_schedule(config.train.lr, 1000, 100, 0.01, 10, 0.1)
   state, tx = create_state(config, 1, sched, jax.random.PRNGKey(0))
   mesh = data_mesh()
-  step = jit_train_step(make_train_step(config, 1, tx, sched), mesh)
+  step = jit_train_step(make_train_step(config, 1, tx, sched), mesh, compiler_options(config))
   state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
   return state, step, mesh
 
