@@ -214,3 +214,20 @@ def test_strided_input_gradient_subpixel(case):
   via_vjp = jax.vjp(lambda x_: conv_grad.conv2d(x_, k, s, pads), x)[1](g)[0]
   np.testing.assert_array_equal(np.asarray(via_vjp), np.asarray(jax.jit(
       lambda g_, k_: conv_grad.input_grad_subpixel(g_, k_, s, pads, (h, w)))(g, k)))
+
+
+@needs_kernels
+def test_builds_from_an_empty_cache(tmp_path):
+  """A fresh machine: the library is compiled into an empty cache folder, and found there next time."""
+  script = textwrap.dedent("""
+      import os, sys
+      from streammos_jax.model import cpu_kernels
+      print(cpu_kernels.available(), sorted(os.listdir(sys.argv[1])))
+  """)
+  env = {**os.environ, "STREAMMOS_KERNEL_CACHE": str(tmp_path), "PYTHONPATH": REPO_ROOT}
+  runs = [subprocess.run([sys.executable, "-c", script, str(tmp_path)], capture_output=True, text=True,
+                         env=env, timeout=300) for _ in range(2)]
+  for r in runs:
+    assert r.returncode == 0, r.stderr[-2000:]
+  first, second = (r.stdout.strip() for r in runs)
+  assert first == second and first.startswith("True ['cpu_kernels_") and first.count(".so") == 1, (first, second)
