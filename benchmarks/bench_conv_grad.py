@@ -27,6 +27,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import jax  # noqa: E402
 import jax.extend  # noqa: E402
@@ -34,6 +35,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
 
+from bench_train import _step_fn  # noqa: E402  (state, step and mesh as train_loop builds them)
 from configs import kitti_cpu, small, streammos_v  # noqa: E402
 from streammos_jax.model import conv_grad, cpu_kernels  # noqa: E402
 from streammos_jax.model.dummy import random_window  # noqa: E402
@@ -55,17 +57,6 @@ def _batch(config):
   rng = np.random.default_rng(0)
   return {**w, "mos_BxTxP": rng.integers(0, 3, (b, t, p)).astype(np.int32),
           "movable_BxTxP": rng.integers(0, 3, (b, t, p)).astype(np.int32)}
-
-
-def _train_step(config):
-  from streammos_jax.training import optim
-  from streammos_jax.training.train_step import (create_state, data_mesh, jit_train_step,
-                                                 make_train_step)
-  sched = optim.lr_schedule(config.train.lr, 1000, 100, 0.01, 10, 0.1)
-  state, tx = create_state(config, 1, sched, jax.random.PRNGKey(0))
-  mesh = data_mesh()
-  state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
-  return state, jit_train_step(make_train_step(config, 1, tx, sched), mesh, compiler_options(config)), mesh
 
 
 def conv_shapes(config) -> list[tuple]:
@@ -141,7 +132,7 @@ def train_ab(name: str, steps: int) -> None:
   sides = {}
   for on in (False, True):
     conv_grad.use_fast_gradients(on)
-    state, step, mesh = _train_step(config)
+    state, step, mesh = _step_fn(config)
     batch = put_batch(_batch(config), mesh)
     t0 = time.perf_counter()
     state, m = step(state, batch)

@@ -1,16 +1,16 @@
 """NHWC convolutions with fast gradients on CPU (issue 13); XLA's own everywhere else.
 
-XLA:CPU computes a convolution's weight gradient at 25-35 % of the forward's GFLOP/s (3x3) and
-6-12 % (1x1 at 512 x 512 x 192 -> 32), so it dominates a CPU training step (docs/SPEED.md).
+XLA:CPU computes a convolution's weight gradient at 10-107 % (median 32 %) of the forward's
+GFLOP/s on this project's shapes, so it dominates a CPU training step (docs/SPEED.md section 5).
 `conv_general_dilated` is a drop-in for `lax.conv_general_dilated` (flax's
 `nn.Conv(conv_general_dilated=...)`): on the CPU backend an undilated, ungrouped NHWC / HWIO
 float32 convolution with equal strides gets a custom VJP:
 - forward: `lax.conv_general_dilated`, unchanged, bit for bit;
-- dW: the hand-written kernel `cpu_kernels.conv_weight_grad` (cpu_kernels.cc), at 65-130 % of
+- dW: the hand-written kernel `cpu_kernels.conv_weight_grad` (cpu_kernels.cc), at 67-300 % of
   the forward's GFLOP/s; where the kernels cannot be built, a 1x1 convolution's dW is the dot
   x^T g and the others' is XLA's;
 - dX: the dot g W^T for 1x1 stride-1 convolutions; for strided ones s^2 small stride-1
-  convolutions, one per input parity (`input_grad_subpixel`, 1.5-4.7x faster than XLA's
+  convolutions, one per input parity (`input_grad_subpixel`, 1.2-5x faster than XLA's
   convolution over the zero-dilated gradient); otherwise XLA's (the transposed convolution).
 The gradients equal XLA's up to float32 summation order (tests/test_conv_grad.py checks both
 against float64). Every other case, and every other backend, is XLA's own.
@@ -91,7 +91,7 @@ def input_grad_subpixel(g_NxHoxWoxD: jax.Array, kernel_KhxKwxCxD: jax.Array, str
                         in_hw: Tuple[int, int]) -> jax.Array:
   """dX of a strided convolution as s^2 stride-1 convolutions of g, one per input parity.
 
-  XLA:CPU computes it as one convolution over the zero-dilated g (s^2 times the work, at 3-8
+  XLA:CPU computes it as one convolution over the zero-dilated g (s^2 times the work, at 8-27
   GFLOP/s here); input pixels (s m + py, s m + px) only ever meet the kernel taps a with
   (py + pad - a) % s == 0, so each parity class is a small dense convolution of g with those
   taps (transposed), put in place by interior padding. Same sums, other order.

@@ -6,8 +6,8 @@ with the system's C++ compiler (`$CXX`, else g++, c++ or clang++; 5-15 s) agains
 FFI headers, with `-march=native`, and kept in a cache folder (`$STREAMMOS_KERNEL_CACHE`, else
 `$XDG_CACHE_HOME/streammos_jax`, else ~/.cache/streammos_jax) under a name hashed from the
 source, the jaxlib version, the compiler, its flags and the CPU's feature flags, so a change of
-any of them builds anew. Where no compiler works, or with `STREAMMOS_CPU_KERNELS=0`,
-`available()` is False (one warning says why) and conv_grad.py keeps XLA's gradients.
+any of them builds anew. Where no compiler works, `available()` is False (one warning says
+why), as with `STREAMMOS_CPU_KERNELS=0` (silently), and conv_grad.py keeps XLA's gradients.
 """
 from __future__ import annotations
 
@@ -101,7 +101,7 @@ def available() -> bool:
         _state["handle"] = handle
         _state["ok"] = True
       except Exception as e:  # noqa: BLE001 - any failure means: use the pure-JAX path
-        warnings.warn(f"streammos_jax CPU kernels unavailable ({e}); using the pure-JAX projections")
+        warnings.warn(f"streammos_jax CPU kernels unavailable ({e}); using XLA's convolution gradients")
     return _state["ok"]
 
 
@@ -115,7 +115,8 @@ def _ffi_call(name: str, result: jax.ShapeDtypeStruct):
 
 def conv_weight_grad(x_NxHxWxC: jax.Array, g_NxHoxWoxD: jax.Array, kernel: tuple[int, int],
                      stride: int, padding: tuple[int, int]) -> jax.Array:
-  """dW [kh, kw, C, D] of an NHWC / HWIO convolution (symmetric padding, no dilation)."""
+  """dW [kh, kw, C, D] of an NHWC / HWIO convolution (no dilation); `padding`: the (top, left)
+  pads, the bottom / right ones follow from g's shape."""
   kh, kw = kernel
   call = _ffi_call("conv_weight_grad", jax.ShapeDtypeStruct(
       (kh, kw, x_NxHxWxC.shape[-1], g_NxHoxWoxD.shape[-1]), jnp.float32))
