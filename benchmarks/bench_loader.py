@@ -2,10 +2,13 @@
 
     python benchmarks/bench_loader.py                       # fake sequences in a temp dir
     python benchmarks/bench_loader.py --data-root data/synthetic --batches 10
+    python benchmarks/bench_loader.py --configs kitti_real      # real scans of ../shared and data/synthetic
 
 Without --data-root, writes random SemanticKITTI-layout sequences (points_per_scan points per
 scan: 30k for small, 125k like an HDL-64E scan for the paper config, with a few car instances so
-copy-paste has a bank) and trains on those.
+copy-paste has a bank) and trains on those. `kitti_real` reads what configs/kitti_real.py trains
+on (../shared/data/semantickitti-train and the simulator's data/synthetic) and gives one row for
+its real runs and one for its simulated runs.
 """
 from __future__ import annotations
 
@@ -19,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from configs import small, streammos_v  # noqa: E402
+from configs import kitti_real, small, streammos_v  # noqa: E402
 from streammos_jax.data import kitti_io, loader  # noqa: E402
 from streammos_jax.data.dataset import SemanticKittiSequences  # noqa: E402
 
@@ -52,8 +55,8 @@ def write_fake(root: str, seqs: list[str], frames: int, points: int, seed: int =
 
 
 def bench(name: str, cfg, root: str, seqs: list[str], batches: int, workers: int | None,
-          backend: str) -> dict:
-  ds = SemanticKittiSequences(root, seqs, cfg)
+          backend: str, ds=None) -> dict:
+  ds = ds if ds is not None else SemanticKittiSequences(root, seqs, cfg)
   _ = ds.object_bank  # built once per dataset; excluded from the timing
   t0 = time.perf_counter()
   ds.train_sample(0, np.random.default_rng(0))
@@ -83,6 +86,14 @@ def main() -> None:
   makers = {"small": (small.get_config, 30_000), "paper": (streammos_v.get_config, 125_000)}
   rows = []
   for name in args.configs.split(","):
+    if name == "kitti_real":
+      from streammos_jax.data.training_data import open_training_data
+      cfg = kitti_real.get_config()
+      mixed = open_training_data(cfg, stage=1).train
+      for part, ds in (("real", mixed.primary), ("simulated", mixed.mix)):
+        rows.append(bench(f"kitti_real, {part} runs", cfg, "", [], args.batches, args.workers,
+                          args.backend, ds=ds))
+      continue
     make, pts = makers[name]
     cfg = make()
     with tempfile.TemporaryDirectory() as tmp:

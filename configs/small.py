@@ -28,6 +28,8 @@ def get_config():
   c.data.eval_points = 32_768         # a 32 x 1024 sensor returns at most 32,768 points
   c.data.num_workers = 2
   c.data.augment.copy_paste_max = 6
+  c.data.augment.copy_paste_draw = "kind"      # the measured headline's recipe: one of 3 kinds, then an object
+  c.data.augment.copy_paste_min_points = 20
   c.model.point_channels = 32
   c.model.widths = (16, 32, 64)
   c.model.ffn = 128

@@ -38,6 +38,11 @@ def get_config() -> ml_collections.ConfigDict:
   c.data.eval_points = 160_000      # smallest evaluation pad size (larger scans: buckets, dataset.py)
   c.data.run_length = 3             # T windows per training sample (memory streamed through them)
   c.data.train_frame_list = "authors"   # stage 1 on SemanticKITTI: the authors' frame list [code]; "all"
+  c.data.missing_sequences = "warn"     # a listed sequence the root lacks: one line, trained without; "error"
+  c.data.val_root = ""                  # folder of data.val_sequences ("": data.root)
+  c.data.mix_root = ""                  # a second folder mixed into training (configs/kitti_real.py: the simulator)
+  c.data.mix_sequences = ()             # its training sequences
+  c.data.mix_fraction = 0.0             # share of every epoch's samples from mix_root (0: no mix)
   c.data.window_order = "newest_first"  # training windows as the authors feed them; "oldest_first": ours
   c.data.num_workers = 4
   c.data.prefetch = 4
@@ -54,6 +59,8 @@ def get_config() -> ml_collections.ConfigDict:
   c.data.augment.copy_paste_style = "authors"  # class-balanced draw, every object |v| ~ U(0, max) [code]; "ours"
   c.data.augment.copy_paste_speeds = (15.0, 8.0, 3.0)  # max |v| (m/s): vehicle, two-wheeler, person [code]
   c.data.augment.copy_paste_bank = "full"      # every instance of the training frames [code]; "sampled": ours
+  c.data.augment.copy_paste_draw = "class"     # a semantic class uniformly, then an object [code]; "kind"
+  c.data.augment.copy_paste_min_points = 10    # bank objects of fewer points are never pasted [code]
 
   c.model = ml_collections.ConfigDict()
   c.model.point_channels = 64
@@ -79,7 +86,7 @@ def get_config() -> ml_collections.ConfigDict:
 
   c.train = ml_collections.ConfigDict()
   c.train.batch_size = 6
-  c.train.epochs = 48
+  c.train.epochs = 48.0              # float: a variant may train part of an epoch (configs/kitti_real.py)
   c.train.lr = 0.02
   c.train.init_from = ""             # stage 1 from another run's weights (training/warm_start.py); "": fresh
   c.train.momentum = 0.9
@@ -101,7 +108,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.train.keep_checkpoints = 2
 
   c.stage2 = ml_collections.ConfigDict()
-  c.stage2.epochs = 10
+  c.stage2.epochs = 10.0
   c.stage2.batch_size = 8
   c.stage2.decay_every_epochs = 2.0
   c.stage2.frozen_mode = "train"      # frozen network's BN in training mode [code]; "inference": ours

@@ -60,17 +60,21 @@ def enable_compilation_cache() -> None:
 
 
 def ensure_data(config) -> None:
-  """Generates the simulator's data set when the config points at the absent default root."""
-  root = config.data.root
-  if os.path.isdir(os.path.join(root, "sequences")):
-    return
-  if os.path.normpath(root) != os.path.normpath("data/synthetic") and not root.endswith("synthetic"):
-    from streammos_jax.data.kitti_io import DataError
-    raise DataError(f"{root}: no sequences/ folder (give the SemanticKITTI root: "
-                    f"--config.data.root for train.py, --data-root for evaluate.py)")
-  from streammos_jax.synthetic.simulate import generate
-  print(f"generating the simulator's '{config.data.synthetic_preset}' data set into {root} ...", flush=True)
-  generate(root, preset=config.data.synthetic_preset, seed=0)
+  """Generates the simulator's data set when the config points at the absent default root (data.root,
+  and data.mix_root when a mix is configured)."""
+  roots = [config.data.root]
+  if float(config.data.get("mix_fraction", 0.0)) > 0:
+    roots.append(config.data.mix_root)
+  for root in roots:
+    if os.path.isdir(os.path.join(root, "sequences")):
+      continue
+    if os.path.normpath(root) != os.path.normpath("data/synthetic") and not root.endswith("synthetic"):
+      from streammos_jax.data.kitti_io import DataError
+      raise DataError(f"{root}: no sequences/ folder (give the SemanticKITTI root: "
+                      f"--config.data.root for train.py, --data-root for evaluate.py)")
+    from streammos_jax.synthetic.simulate import generate
+    print(f"generating the simulator's '{config.data.synthetic_preset}' data set into {root} ...", flush=True)
+    generate(root, preset=config.data.synthetic_preset, seed=0)
 
 
 def run_train(config, workdir: str, stage: int, progress: bool) -> int:
@@ -124,6 +128,8 @@ def run_evaluate(args) -> int:
     else:
       split = args.split or config.eval.split
       seqs = list(config.data[f"{split}_sequences"])
+      if not args.data_root and split in ("val", "test") and config.data.get("val_root", ""):
+        root = config.data.val_root   # configs/kitti_real.py: trains on real scans, validates on the simulator
     if not args.data_root:
       ensure_data(config)
     dataset = SemanticKittiSequences(root, seqs, config)

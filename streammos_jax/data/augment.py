@@ -183,7 +183,8 @@ class LazyBank:
         aug = self._dataset.data_cfg.augment
         full = aug.get("copy_paste_bank", "full") == "full"   # 'full' [code] | 'sampled' (ours)
         self._bank = ObjectBank.build(self._dataset, max_objects=-1 if full else 512,
-                                      max_frames=-1 if full else 64)
+                                      max_frames=-1 if full else 64,
+                                      min_points=int(aug.get("copy_paste_min_points", 10)))
       return self._bank
 
 
@@ -212,27 +213,38 @@ def speed_label(speed: float) -> int:
 class PasteStyle:
   """How objects and speeds are drawn (config `data.augment`; README "Deviations").
 
-  authors [code]: a class uniformly among the kinds present, then an object of it; every object
-  gets |v| ~ U(0, max_speed[kind]) with max (15, 8, 3) m/s. Ours: an object uniformly from the
-  bank; a speed U(0, (12, 7, 2.5)) with probability 0.6, else 0 (parked objects too).
+  authors [code]: a class uniformly among the classes present, then an object of it; every
+  object gets |v| ~ U(0, max_speed[kind]) with max (15, 8, 3) m/s. Their classes are the eight
+  folders of their bank (car, truck, other-vehicle; bicycle, bicyclist, motorcycle, motorcyclist;
+  person), so `balance="class"` draws over semantic classes; `"kind"` (configs/small.py's
+  measured recipe) over the three kinds. Ours: an object uniformly from the bank; a speed
+  U(0, (12, 7, 2.5)) with probability 0.6, else 0 (parked objects too).
   """
   max_speed: tuple = AUTHORS_MAX_SPEED
   moving_p: float = 1.0
   class_balanced: bool = True
+  balance: str = "class"        # class [code] | kind
 
   @classmethod
   def from_config(cls, aug_cfg) -> "PasteStyle":
     if aug_cfg.get("copy_paste_style", "authors") == "ours":
       return cls(tuple(MAX_SPEED[k] for k in KINDS), 0.6, False)
-    return cls(tuple(aug_cfg.get("copy_paste_speeds", AUTHORS_MAX_SPEED)), 1.0, True)
+    balance = aug_cfg.get("copy_paste_draw", "class")
+    if balance not in PASTE_DRAWS:
+      raise ValueError(f"data.augment.copy_paste_draw={balance!r}; expected one of {PASTE_DRAWS}")
+    return cls(tuple(aug_cfg.get("copy_paste_speeds", AUTHORS_MAX_SPEED)), 1.0, True, balance)
+
+
+PASTE_DRAWS = ("class", "kind")
 
 
 def _draw_object(bank: ObjectBank, style: PasteStyle, rng: np.random.Generator) -> BankObject:
   if not style.class_balanced:
     return bank.objects[rng.integers(len(bank))]
-  kinds = sorted({o.kind for o in bank.objects})
-  kind = kinds[rng.integers(len(kinds))]
-  members = [o for o in bank.objects if o.kind == kind]
+  key = (lambda o: o.static_id) if style.balance == "class" else (lambda o: o.kind)
+  groups = sorted({key(o) for o in bank.objects})
+  group = groups[rng.integers(len(groups))]
+  members = [o for o in bank.objects if key(o) == group]
   return members[rng.integers(len(members))]
 
 

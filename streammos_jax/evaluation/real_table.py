@@ -2,12 +2,14 @@
 
     python -m streammos_jax.evaluation.real_table --checkpoint ckpt/ [--json real.json] [--render DIR]
     python -m streammos_jax.evaluation.real_table --baseline [--checkpoint ckpt/ | --config configs/small.py]
+    python -m streammos_jax.evaluation.real_table --checkpoint ckpt_real/ [--sources auto|mini|sample,mini]
 
 Streams ../shared/data/semantickitti-sample (sequence 00: 10 scans, 3 labelled; the unlabelled ones
 still pass through both memories but are not scored) and ../shared/data/semantickitti-mini
 (sequences 04, 05, 07, 10 labelled scans each) through the same evaluation as evaluate.py, with the
 checkpoint's own configuration (only the data root changes; real scans use the bucketed padding of
-`dataset.eval_pad_size`). Prints markdown: moving IoU of raw / V / VI per sequence and overall (one
+`dataset.eval_pad_size`). A model trained on real scans (configs/kitti_real.py) is measured on mini
+only: the sample's scans are training scans. Prints markdown: moving IoU of raw / V / VI per sequence and overall (one
 confusion matrix over all 33 labelled scans), precision and recall, and the false positives and
 false negatives by TRUE SemanticKITTI class. `--json FILE` writes the numbers.
 
@@ -119,6 +121,13 @@ def real_table(config, variables, sources: list[tuple[str, list[str]]], *, predi
   return result
 
 
+def trained_on_real_scans(config) -> bool:
+  """True when the config's training folder (data.root) holds real scans, not the simulator's."""
+  from streammos_jax.data.frame_list import is_simulated
+  root = config.data.root
+  return os.path.isdir(os.path.join(root, "sequences")) and not is_simulated(root)
+
+
 def _pct(x: float) -> str:
   return "—" if x is None or not np.isfinite(x) else f"{100 * x:.2f}"
 
@@ -189,6 +198,9 @@ def _parse_args(argv):
   p.add_argument("--threshold", type=float, default=BASELINE_THRESHOLD_M, help="baseline threshold (m)")
   p.add_argument("--sample-root", default=DEFAULT_SAMPLE, help="real sample with sequence 00")
   p.add_argument("--mini-root", default=DEFAULT_MINI, help="real mini set with sequences 04, 05, 07")
+  p.add_argument("--sources", default="auto", choices=("auto", "mini", "sample,mini"),
+                 help="auto (default): mini only for a model trained on real scans (the sample's "
+                      "scans are in ../shared/data/semantickitti-train), else sample and mini")
   p.add_argument("--json", default=None, metavar="FILE", help="write the numbers here as JSON")
   p.add_argument("--render", default=None, metavar="DIR", help="BEV PNGs and IoU plots (never commit them)")
   p.add_argument("--tta", action=argparse.BooleanOptionalAction, default=None,
@@ -225,7 +237,12 @@ def main(argv: list[str] | None = None) -> int:
       variables = None
       predictions = lambda ds: baseline_predictions(config, ds, args.threshold, offsets=args.offsets,
                                                     max_frames=args.max_frames)
-    sources = [(args.sample_root, list(SAMPLE_SEQUENCES)), (args.mini_root, list(MINI_SEQUENCES))]
+    sources = [(args.mini_root, list(MINI_SEQUENCES))]
+    if args.sources == "sample,mini" or (args.sources == "auto" and not trained_on_real_scans(config)):
+      sources.insert(0, (args.sample_root, list(SAMPLE_SEQUENCES)))
+    elif args.sources == "auto":
+      print(f"{config.data.root}: the model trained on real scans, so the sample (its scans are "
+            "training scans) is left out: mini 04, 05, 07 only", file=sys.stderr)
     result = real_table(config, variables, sources, predictions=predictions, tta=args.tta,
                         render_dir=args.render, max_frames=args.max_frames, progress=not args.no_progress)
   except cli.user_errors() + (ValueError,) as e:

@@ -10,9 +10,8 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from streammos_jax.data import frame_list
-from streammos_jax.data.dataset import SemanticKittiSequences
 from streammos_jax.data.loader import TrainLoader
+from streammos_jax.data.training_data import open_training_data
 from streammos_jax.training import checkpoint as ckpt_lib
 from streammos_jax.training import optim
 from streammos_jax.training.logging_utils import MetricWriter
@@ -75,9 +74,10 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
   """Trains one stage into `workdir`, resuming from its latest checkpoint when one exists."""
   config = stage_config(config, stage)
   ckpt_lib.write_config(workdir, config, stage)
-  train_ds = SemanticKittiSequences(config.data.root, list(config.data.train_sequences), config,
-                                    run_frames=frame_list.train_frames(config) if stage == 1 else None)
-  val_ds = SemanticKittiSequences(config.data.root, list(config.data.val_sequences), config)
+  data = open_training_data(config, stage)
+  for line in data.lines:
+    print(line, flush=True)
+  train_ds, val_ds = data.train, data.val
   loader_probe = TrainLoader(train_ds, config.train.batch_size, seed=config.seed, start_step=0,
                              num_workers=config.data.num_workers, prefetch=config.data.prefetch)
   steps_per_epoch = loader_probe.steps_per_epoch
@@ -135,14 +135,15 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
         host["data_wait_s"] = loader.wait_seconds
         writer.write(step, host)
         bar.set_postfix(loss=f"{float(host['loss']):.3f}", sps=f"{host['samples_per_s']:.2f}")
-      val_due = (epoch_end and (step // steps_per_epoch) % config.train.eval_every_epochs == 0) or is_last
+      val_due = val_ds is not None and (
+          (epoch_end and (step // steps_per_epoch) % config.train.eval_every_epochs == 0) or is_last)
       if val_due:
         val = validation_iou(config, state.params, state.batch_stats, val_ds, config.train.val_frames)
         writer.write(step, val)
         last_iou = val["val_movable_iou" if stage == 2 else "val_moving_iou"]
         bar.write(f"step {step}: " + ", ".join(f"{k} {100 * v:.2f}" for k, v in val.items()))
         best_iou = max(best_iou, last_iou)
-      if val_due or step % config.train.checkpoint_every == 0:
+      if val_due or is_last or step % config.train.checkpoint_every == 0:
         ckpts.save(state, {"step": step, "stage": stage, "epoch": step / steps_per_epoch,
                            "config_name": config.name}, val_iou=last_iou if val_due else None)
   finally:

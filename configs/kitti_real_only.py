@@ -1,0 +1,27 @@
+"""The real-only row of the real-data table: configs/kitti_real.py from scratch, no simulated windows.
+
+    python train.py --stage 1 --config configs/kitti_real_only.py --workdir ckpt_real_only
+    python train.py --stage 2 --config configs/kitti_real_only.py --workdir ckpt_real_only
+    python -m streammos_jax.evaluation.real_table --checkpoint ckpt_real_only
+
+Deltas from configs/kitti_real.py: no simulator mix (an epoch is the 48 real runs, 12 steps), no
+warm start (fresh weights), at the small model's learning rate, and the same number of steps:
+8.17 epochs = 98 stage-1 steps, decayed after 6.5 epochs (step 78), as kitti_real's 0.5 / 0.4 of
+its 196-step epoch; stage 2 3.25 epochs = 39 steps. Measured: docs/RESULTS.md, "Training on real
+scans".
+"""
+from configs import kitti_real
+
+
+def get_config():
+  c = kitti_real.get_config()
+  c.name = "kitti_real_only"
+  c.data.mix_fraction = 0.0
+  c.train.init_from = ""
+  c.train.lr = 0.02
+  c.train.epochs = 8.17
+  c.train.decay_every_epochs = 6.5
+  c.train.eval_every_epochs = 100       # validation only at the last step, as kitti_real
+  c.stage2.epochs = 3.25
+  c.stage2.decay_every_epochs = 2.7
+  return c

@@ -1,0 +1,132 @@
+"""What one training stage reads: the sequences a folder has, the frame list, a second data set mixed in.
+
+A SemanticKITTI folder may hold only part of the benchmark (`../shared/data/semantickitti-train`
+has 6 of its 10 training sequences, 10 scans each). `open_training_data` keeps the configured
+sequences the folder has and says in one line which it lacks (`data.missing_sequences = "warn"`;
+"error" stops instead), says how many frames of the authors' stage-1 list the folder holds, and,
+with `data.mix_fraction > 0`, mixes the runs of a second folder (`data.mix_root`, e.g. the
+simulator next to real scans) into every epoch at that fraction (`MixedRuns`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+
+from streammos_jax.data import frame_list, kitti_io
+from streammos_jax.data.dataset import SemanticKittiSequences
+
+MISSING_POLICIES = ("warn", "error")
+
+
+@dataclasses.dataclass
+class TrainingData:
+  train: "SemanticKittiSequences | MixedRuns"
+  val: SemanticKittiSequences | None      # None: no validation sequence in the folder
+  lines: list[str]                        # one-line reports for the log
+
+
+class MixedRuns:
+  """The training runs of `primary` with those of `mix` making up `mix_fraction` of every epoch.
+
+  An epoch holds E = max(n_mix / f, n_primary / (1 - f)) samples, round(E * f) of them from `mix`:
+  the larger side's runs once each, the smaller side's cycled (every repeat gets its own
+  augmentation draw, as the loader seeds each position of an epoch apart). So E depends only on
+  the larger side: with the simulator as the larger side, the epoch and the learning-rate
+  schedule stay the same whatever the number of real scans (the learning curve relies on it).
+  """
+
+  def __init__(self, primary, mix, mix_fraction: float):
+    f = float(mix_fraction)
+    if not 0.0 < f < 1.0:
+      raise ValueError(f"data.mix_fraction={mix_fraction!r}; expected 0 < fraction < 1 (0: no mix)")
+    self.primary, self.mix, self.mix_fraction = primary, mix, f
+    self.data_cfg = primary.data_cfg
+    n_p, n_m = primary.num_train_samples, mix.num_train_samples
+    if n_p == 0 or n_m == 0:
+      raise ValueError("MixedRuns: both data sets need training runs "
+                       f"(primary {n_p}, mix {n_m})")
+    total = int(np.ceil(max(n_m / f, n_p / (1.0 - f))))
+    self.num_mix = int(round(total * f))
+    self.num_primary = total - self.num_mix
+
+  @property
+  def num_train_samples(self) -> int:
+    return self.num_primary + self.num_mix
+
+  def source_of(self, i: int) -> tuple[str, int]:
+    """('primary' | 'mix', run index) of sample i."""
+    if i < self.num_primary:
+      return "primary", i % self.primary.num_train_samples
+    return "mix", (i - self.num_primary) % self.mix.num_train_samples
+
+  def train_sample(self, i: int, rng: np.random.Generator) -> dict:
+    which, j = self.source_of(int(i))
+    return (self.primary if which == "primary" else self.mix).train_sample(j, rng)
+
+
+def present_sequences(root: str, sequences, what: str, policy: str) -> tuple[list[str], str | None]:
+  """The `sequences` that `root/sequences/` holds, and a line naming the absent ones (or None)."""
+  if policy not in MISSING_POLICIES:
+    raise ValueError(f"data.missing_sequences={policy!r}; expected one of {MISSING_POLICIES}")
+  seqs = [str(s) for s in sequences]
+  have = [s for s in seqs if os.path.isdir(os.path.join(root, "sequences", s))]
+  absent = [s for s in seqs if s not in have]
+  if not absent:
+    return have, None
+  if policy == "error" or (not have and what in ("train", "mix")):
+    raise kitti_io.DataError(
+        f"{os.path.join(root, 'sequences')}: {what} sequence(s) {', '.join(absent)} not found"
+        + ("" if have else " (none of data." + f"{what}_sequences is there)"))
+  return have, (f"{os.path.join(root, 'sequences')}: {what} sequence(s) {', '.join(absent)} not found; "
+                + (f"using {', '.join(have)}" if have else "none left"))
+
+
+def _frame_list_line(config, runs: dict[str, set[int]], ds: SemanticKittiSequences) -> str:
+  listed = sum(len(v) for v in runs.values())
+  held = sum(len(runs.get(s, set()) & set(ds.sequence_frames(s))) for s in ds.sequences)
+  return (f"data.train_frame_list={config.data.train_frame_list!r}: {listed:,} frames listed, {held} of "
+          f"them in {config.data.root} ({', '.join(ds.sequences)}); {ds.num_train_samples} training runs "
+          "end on one")
+
+
+def open_training_data(config, stage: int) -> TrainingData:
+  """The stage's training runs and validation frames, with what was left out said in `lines`."""
+  data = config.data
+  policy = str(data.get("missing_sequences", "warn"))
+  lines = []
+  seqs, line = present_sequences(data.root, data.train_sequences, "train", policy)
+  lines += [line] if line else []
+  runs = frame_list.train_frames(config) if stage == 1 else None
+  train = SemanticKittiSequences(data.root, seqs, config, run_frames=runs)
+  if runs is not None:
+    lines.append(_frame_list_line(config, runs, train))
+    if train.num_train_samples == 0:
+      raise kitti_io.DataError(f"{data.root}: no training run ends on a frame of data.train_frame_list "
+                               f"({config.data.train_frame_list!r}); use data.train_frame_list='all'")
+  fraction = float(data.get("mix_fraction", 0.0))
+  if fraction > 0:
+    mix_seqs, line = present_sequences(data.mix_root, data.mix_sequences, "mix", policy)
+    lines += [line] if line else []
+    mix_cfg = config.copy_and_resolve_references()
+    with mix_cfg.unlocked():
+      mix_cfg.data.root = data.mix_root
+    mixed = MixedRuns(train, SemanticKittiSequences(data.mix_root, mix_seqs, mix_cfg), fraction)
+    lines.append(f"training mix: {mixed.num_primary} samples an epoch from {data.root} "
+                 f"({train.num_train_samples} runs), {mixed.num_mix} from {data.mix_root} "
+                 f"({mixed.mix.num_train_samples} runs)")
+    train = mixed
+  val_root = data.get("val_root", "") or data.root
+  val_seqs, line = present_sequences(val_root, data.val_sequences, "val", policy)
+  val = None
+  if val_seqs:
+    val_cfg = config.copy_and_resolve_references()
+    with val_cfg.unlocked():
+      val_cfg.data.root = val_root
+    val = SemanticKittiSequences(val_root, val_seqs, val_cfg)
+  else:
+    line = (line or f"{val_root}: no data.val_sequences") + (
+        "; in-training validation is skipped and the latest checkpoint is the one used")
+  lines += [line] if line else []
+  return TrainingData(train, val, lines)
