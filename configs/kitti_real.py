@@ -22,8 +22,11 @@ after 0.4 epoch (step 78); stage 2 trains the movable head for 0.2 epoch (39 ste
 at the end, on simulated val 04 (nothing is selected: the last checkpoint is the one used).
 Real mini 04/05/07 is never trained, tuned or selected on.
 
-Measured on this CPU with nothing else running: see docs/RESULTS.md, "Training on real scans"
-(wall time of both stages, the three seeds and the learning curve).
+Measured on this 2-core CPU (docs/RESULTS.md, "Training on real scans"): stage 1 steps at 5.6 s
+alone (steps 60-98 of seed 2), about 10 minutes for the 98 steps with compilation and the final
+validation; 754 s wall for seed 2 (other work beside it part of the time) and 1079-1141 s with a
+second training sharing the cores. Stage 2: 82 s alone, 129-165 s shared. Real mini, three seeds
+(stage 2): raw 31.11 +- 2.66, V 31.58 +- 2.80, VI 32.75 +- 1.69 (simulator only: raw 18.48).
 """
 from configs import small
 

@@ -8,7 +8,9 @@ Deltas from configs/kitti_real.py: no simulator mix (an epoch is the 48 real run
 warm start (fresh weights), at the small model's learning rate, and the same number of steps:
 8.17 epochs = 98 stage-1 steps, decayed after 6.5 epochs (step 78), as kitti_real's 0.5 / 0.4 of
 its 196-step epoch; stage 2 3.25 epochs = 39 steps. Measured: docs/RESULTS.md, "Training on real
-scans".
+scans": stage 1 1186 s and stage 2 163 s wall with a second training sharing the 2 cores; no
+point of real mini called moving (raw / V / VI 0.00) and simulated val 0.00: in this budget the
+real scans alone teach no motion.
 """
 from configs import kitti_real
 

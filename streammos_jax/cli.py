@@ -113,6 +113,14 @@ def apply_overrides(config, pairs: list[str]):
   return config
 
 
+def split_root(config, split: str) -> str:
+  """The folder of a split's sequences: `data.val_root` for val and test when set (configs/kitti_real.py
+  trains on real scans and validates on the simulator), else `data.root`."""
+  if split in ("val", "test") and config.data.get("val_root", ""):
+    return config.data.val_root
+  return config.data.root
+
+
 def run_evaluate(args) -> int:
   """evaluate.py's body: load, stream, vote, score, write; one-line errors for bad input."""
   enable_compilation_cache()
@@ -122,14 +130,13 @@ def run_evaluate(args) -> int:
     from streammos_jax.evaluation.run import evaluate, format_table, json_line
     config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage)
     apply_overrides(config, args.set)
-    root = args.data_root or config.data.root
     if args.sequences:
       seqs = [s.strip() for s in args.sequences.split(",") if s.strip()]
+      root = args.data_root or config.data.root
     else:
       split = args.split or config.eval.split
       seqs = list(config.data[f"{split}_sequences"])
-      if not args.data_root and split in ("val", "test") and config.data.get("val_root", ""):
-        root = config.data.val_root   # configs/kitti_real.py: trains on real scans, validates on the simulator
+      root = args.data_root or split_root(config, split)
     if not args.data_root:
       ensure_data(config)
     dataset = SemanticKittiSequences(root, seqs, config)

@@ -8,8 +8,8 @@ Streams ../shared/data/semantickitti-sample (sequence 00: 10 scans, 3 labelled; 
 still pass through both memories but are not scored) and ../shared/data/semantickitti-mini
 (sequences 04, 05, 07, 10 labelled scans each) through the same evaluation as evaluate.py, with the
 checkpoint's own configuration (only the data root changes; real scans use the bucketed padding of
-`dataset.eval_pad_size`). A model trained on real scans (configs/kitti_real.py) is measured on mini
-only: the sample's scans are training scans. Prints markdown: moving IoU of raw / V / VI per sequence and overall (one
+`dataset.eval_pad_size`). A model whose training folder holds the sample's scans (configs/kitti_real.py:
+../shared/data/semantickitti-train) is measured on mini only. Prints markdown: moving IoU of raw / V / VI per sequence and overall (one
 confusion matrix over all 33 labelled scans), precision and recall, and the false positives and
 false negatives by TRUE SemanticKITTI class. `--json FILE` writes the numbers.
 
@@ -121,11 +121,16 @@ def real_table(config, variables, sources: list[tuple[str, list[str]]], *, predi
   return result
 
 
-def trained_on_real_scans(config) -> bool:
-  """True when the config's training folder (data.root) holds real scans, not the simulator's."""
-  from streammos_jax.data.frame_list import is_simulated
-  root = config.data.root
-  return os.path.isdir(os.path.join(root, "sequences")) and not is_simulated(root)
+def trained_on_sample(config, sample_root: str) -> bool:
+  """True when a training folder of the config (data.root, data.mix_root) holds the sample's
+  scans: its sequence 00 starts with the same scan file."""
+  import filecmp
+  scan = os.path.join("sequences", SAMPLE_SEQUENCES[0], "velodyne", "000000.bin")
+  roots = [config.data.root] + ([config.data.mix_root] if float(config.data.get("mix_fraction", 0)) > 0 else [])
+  sample = os.path.join(sample_root, scan)
+  return os.path.isfile(sample) and any(
+      os.path.isfile(os.path.join(r, scan)) and filecmp.cmp(os.path.join(r, scan), sample, shallow=False)
+      for r in roots)
 
 
 def _pct(x: float) -> str:
@@ -199,8 +204,8 @@ def _parse_args(argv):
   p.add_argument("--sample-root", default=DEFAULT_SAMPLE, help="real sample with sequence 00")
   p.add_argument("--mini-root", default=DEFAULT_MINI, help="real mini set with sequences 04, 05, 07")
   p.add_argument("--sources", default="auto", choices=("auto", "mini", "sample,mini"),
-                 help="auto (default): mini only for a model trained on real scans (the sample's "
-                      "scans are in ../shared/data/semantickitti-train), else sample and mini")
+                 help="auto (default): mini only for a model whose training folder holds the sample's "
+                      "scans (../shared/data/semantickitti-train does), else sample and mini")
   p.add_argument("--json", default=None, metavar="FILE", help="write the numbers here as JSON")
   p.add_argument("--render", default=None, metavar="DIR", help="BEV PNGs and IoU plots (never commit them)")
   p.add_argument("--tta", action=argparse.BooleanOptionalAction, default=None,
@@ -238,11 +243,11 @@ def main(argv: list[str] | None = None) -> int:
       predictions = lambda ds: baseline_predictions(config, ds, args.threshold, offsets=args.offsets,
                                                     max_frames=args.max_frames)
     sources = [(args.mini_root, list(MINI_SEQUENCES))]
-    if args.sources == "sample,mini" or (args.sources == "auto" and not trained_on_real_scans(config)):
+    if args.sources == "sample,mini" or (args.sources == "auto" and not trained_on_sample(config, args.sample_root)):
       sources.insert(0, (args.sample_root, list(SAMPLE_SEQUENCES)))
     elif args.sources == "auto":
-      print(f"{config.data.root}: the model trained on real scans, so the sample (its scans are "
-            "training scans) is left out: mini 04, 05, 07 only", file=sys.stderr)
+      print(f"{config.data.root}: the model trained on the sample's scans, so the sample is left out: "
+            "mini 04, 05, 07 only", file=sys.stderr)
     result = real_table(config, variables, sources, predictions=predictions, tta=args.tta,
                         render_dir=args.render, max_frames=args.max_frames, progress=not args.no_progress)
   except cli.user_errors() + (ValueError,) as e:
