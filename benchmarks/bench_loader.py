@@ -104,7 +104,8 @@ def main() -> None:
         write_fake(root, seqs, frames=8, points=pts)
       rows.append(bench(name, cfg, root, seqs, args.batches, args.workers, args.backend))
   print(f"\nloader benchmark (backend {args.backend}, {os.cpu_count()} CPUs, "
-        f"data: {args.data_root or 'fake sequences'})")
+        f"data: {args.data_root or 'fake sequences'}"
+        + ("; kitti_real: configs/kitti_real.py's folders" if "kitti_real" in args.configs else "") + ")")
   hdr = ("config", "points", "T", "F", "batch", "workers", "1 sample s", "samples/s", "batches/s")
   print("| " + " | ".join(hdr) + " |")
   print("|" + "---|" * len(hdr))

@@ -71,7 +71,9 @@ def test_paper_config_on_the_training_folder_says_what_is_missing():
   # 00, 01, 02, 06, 10: all ten frames listed; 03: only frame 0 (a run needs 2 frames before it)
   assert "11,284 frames listed, 51 of them in" in text and "40 training runs end on one" in text
   assert data.train.num_train_samples == 40
-  assert data.val is None and "val sequence(s) 08 not found" in text and "skipped" in text
+  assert data.val is None and data.lines[2].endswith(
+      "val sequence(s) 08 not found; in-training validation is skipped and the latest checkpoint is "
+      "the one used")
   assert len(data.lines) == 3 and all("\n" not in line for line in data.lines)
   stage2 = open_training_data(paper_config(), stage=2)       # stage 2: every run, no frame list
   assert stage2.train.num_train_samples == 6 * 8

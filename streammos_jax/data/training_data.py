@@ -79,8 +79,8 @@ def present_sequences(root: str, sequences, what: str, policy: str) -> tuple[lis
     raise kitti_io.DataError(
         f"{os.path.join(root, 'sequences')}: {what} sequence(s) {', '.join(absent)} not found"
         + ("" if have else " (none of data." + f"{what}_sequences is there)"))
-  return have, (f"{os.path.join(root, 'sequences')}: {what} sequence(s) {', '.join(absent)} not found; "
-                + (f"using {', '.join(have)}" if have else "none left"))
+  return have, (f"{os.path.join(root, 'sequences')}: {what} sequence(s) {', '.join(absent)} not found"
+                + (f"; using {', '.join(have)}" if have else ""))
 
 
 def _frame_list_line(config, runs: dict[str, set[int]], ds: SemanticKittiSequences) -> str:
