@@ -62,10 +62,8 @@ def enable_compilation_cache() -> None:
 def ensure_data(config) -> None:
   """Generates the simulator's data set when the config points at the absent default root (data.root,
   and data.mix_root when a mix is configured)."""
-  roots = [config.data.root]
-  if float(config.data.get("mix_fraction", 0.0)) > 0:
-    roots.append(config.data.mix_root)
-  for root in roots:
+  from streammos_jax.data.training_data import training_roots
+  for root in training_roots(config):
     if os.path.isdir(os.path.join(root, "sequences")):
       continue
     if os.path.normpath(root) != os.path.normpath("data/synthetic") and not root.endswith("synthetic"):
@@ -113,19 +111,12 @@ def apply_overrides(config, pairs: list[str]):
   return config
 
 
-def split_root(config, split: str) -> str:
-  """The folder of a split's sequences: `data.val_root` for val and test when set (configs/kitti_real.py
-  trains on real scans and validates on the simulator), else `data.root`."""
-  if split in ("val", "test") and config.data.get("val_root", ""):
-    return config.data.val_root
-  return config.data.root
-
-
 def run_evaluate(args) -> int:
   """evaluate.py's body: load, stream, vote, score, write; one-line errors for bad input."""
   enable_compilation_cache()
   try:
     from streammos_jax.data.dataset import SemanticKittiSequences
+    from streammos_jax.data.training_data import split_root
     from streammos_jax.evaluation.checkpoint_loading import load_model
     from streammos_jax.evaluation.run import evaluate, format_table, json_line
     config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage)

@@ -274,7 +274,7 @@ def test_seed_summary_known_answer(tmp_path, capsys):
 
 def test_evaluate_reads_val_and_test_from_val_root():
   from configs import kitti_real, small
-  from streammos_jax.cli import split_root
+  from streammos_jax.data.training_data import split_root
   c = kitti_real.get_config()
   assert split_root(c, "val") == split_root(c, "test") == "data/synthetic"
   assert split_root(c, "train") == c.data.root == "../shared/data/semantickitti-train"

@@ -209,6 +209,9 @@ def speed_label(speed: float) -> int:
   return 0
 
 
+PASTE_DRAWS = ("class", "kind")   # data.augment.copy_paste_draw
+
+
 @dataclasses.dataclass(frozen=True)
 class PasteStyle:
   """How objects and speeds are drawn (config `data.augment`; README "Deviations").
@@ -222,24 +225,20 @@ class PasteStyle:
   """
   max_speed: tuple = AUTHORS_MAX_SPEED
   moving_p: float = 1.0
-  class_balanced: bool = True
-  balance: str = "class"        # class [code] | kind
+  balance: str = "class"        # class [code] | kind | object (ours: uniform over the bank)
 
   @classmethod
   def from_config(cls, aug_cfg) -> "PasteStyle":
     if aug_cfg.get("copy_paste_style", "authors") == "ours":
-      return cls(tuple(MAX_SPEED[k] for k in KINDS), 0.6, False)
+      return cls(tuple(MAX_SPEED[k] for k in KINDS), 0.6, "object")
     balance = aug_cfg.get("copy_paste_draw", "class")
     if balance not in PASTE_DRAWS:
       raise ValueError(f"data.augment.copy_paste_draw={balance!r}; expected one of {PASTE_DRAWS}")
-    return cls(tuple(aug_cfg.get("copy_paste_speeds", AUTHORS_MAX_SPEED)), 1.0, True, balance)
-
-
-PASTE_DRAWS = ("class", "kind")
+    return cls(tuple(aug_cfg.get("copy_paste_speeds", AUTHORS_MAX_SPEED)), 1.0, balance)
 
 
 def _draw_object(bank: ObjectBank, style: PasteStyle, rng: np.random.Generator) -> BankObject:
-  if not style.class_balanced:
+  if style.balance == "object":
     return bank.objects[rng.integers(len(bank))]
   key = (lambda o: o.static_id) if style.balance == "class" else (lambda o: o.kind)
   groups = sorted({key(o) for o in bank.objects})

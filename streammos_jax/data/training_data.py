@@ -66,6 +66,32 @@ class MixedRuns:
     return (self.primary if which == "primary" else self.mix).train_sample(j, rng)
 
 
+def mix_fraction(config) -> float:
+  """`data.mix_fraction`: the share of every epoch's samples from `data.mix_root` (0: no mix)."""
+  return float(config.data.get("mix_fraction", 0.0))
+
+
+def training_roots(config) -> list[str]:
+  """The folders training reads: `data.root`, and `data.mix_root` when a mix is configured."""
+  return [config.data.root] + ([config.data.mix_root] if mix_fraction(config) > 0 else [])
+
+
+def split_root(config, split: str) -> str:
+  """The folder of a split's sequences: `data.val_root` for val and test when set (configs/kitti_real.py
+  trains on real scans and validates on the simulator), else `data.root`."""
+  if split in ("val", "test") and config.data.get("val_root", ""):
+    return config.data.val_root
+  return config.data.root
+
+
+def _with_root(config, root: str):
+  """A copy of `config` reading `root`."""
+  c = config.copy_and_resolve_references()
+  with c.unlocked():
+    c.data.root = root
+  return c
+
+
 def present_sequences(root: str, sequences, what: str, policy: str) -> tuple[list[str], str | None]:
   """The `sequences` that `root/sequences/` holds, and a line naming the absent ones (or None)."""
   if policy not in MISSING_POLICIES:
@@ -105,26 +131,21 @@ def open_training_data(config, stage: int) -> TrainingData:
     if train.num_train_samples == 0:
       raise kitti_io.DataError(f"{data.root}: no training run ends on a frame of data.train_frame_list "
                                f"({config.data.train_frame_list!r}); use data.train_frame_list='all'")
-  fraction = float(data.get("mix_fraction", 0.0))
+  fraction = mix_fraction(config)
   if fraction > 0:
     mix_seqs, line = present_sequences(data.mix_root, data.mix_sequences, "mix", policy)
     lines += [line] if line else []
-    mix_cfg = config.copy_and_resolve_references()
-    with mix_cfg.unlocked():
-      mix_cfg.data.root = data.mix_root
-    mixed = MixedRuns(train, SemanticKittiSequences(data.mix_root, mix_seqs, mix_cfg), fraction)
+    mix = SemanticKittiSequences(data.mix_root, mix_seqs, _with_root(config, data.mix_root))
+    mixed = MixedRuns(train, mix, fraction)
     lines.append(f"training mix: {mixed.num_primary} samples an epoch from {data.root} "
                  f"({train.num_train_samples} runs), {mixed.num_mix} from {data.mix_root} "
                  f"({mixed.mix.num_train_samples} runs)")
     train = mixed
-  val_root = data.get("val_root", "") or data.root
+  val_root = split_root(config, "val")
   val_seqs, line = present_sequences(val_root, data.val_sequences, "val", policy)
   val = None
   if val_seqs:
-    val_cfg = config.copy_and_resolve_references()
-    with val_cfg.unlocked():
-      val_cfg.data.root = val_root
-    val = SemanticKittiSequences(val_root, val_seqs, val_cfg)
+    val = SemanticKittiSequences(val_root, val_seqs, _with_root(config, val_root))
   else:
     line = (line or f"{val_root}: no data.val_sequences") + (
         "; in-training validation is skipped and the latest checkpoint is the one used")

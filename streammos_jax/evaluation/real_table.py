@@ -125,12 +125,31 @@ def trained_on_sample(config, sample_root: str) -> bool:
   """True when a training folder of the config (data.root, data.mix_root) holds the sample's
   scans: its sequence 00 starts with the same scan file."""
   import filecmp
+  from streammos_jax.data.training_data import training_roots
   scan = os.path.join("sequences", SAMPLE_SEQUENCES[0], "velodyne", "000000.bin")
-  roots = [config.data.root] + ([config.data.mix_root] if float(config.data.get("mix_fraction", 0)) > 0 else [])
   sample = os.path.join(sample_root, scan)
   return os.path.isfile(sample) and any(
       os.path.isfile(os.path.join(r, scan)) and filecmp.cmp(os.path.join(r, scan), sample, shallow=False)
-      for r in roots)
+      for r in training_roots(config))
+
+
+def load_results(paths: list[str]) -> list[dict]:
+  """`--json` results of real_table, all measured on the same sequences; ValueError (one line
+  naming the file) otherwise."""
+  results = []
+  for path in paths:
+    try:
+      with open(path) as f:
+        result = json.load(f)
+    except (OSError, json.JSONDecodeError) as e:
+      raise ValueError(f"{path}: cannot read a real_table JSON ({e})") from None
+    if "moving_iou" not in result:
+      raise ValueError(f"{path}: no moving_iou (a real_table --json file with labelled scans?)")
+    results.append(result)
+  seqs = {tuple(r["sequences"]) for r in results}
+  if len(seqs) > 1:
+    raise ValueError(f"the results were measured on different sequences: {sorted(seqs)}")
+  return results
 
 
 def _pct(x: float) -> str:

@@ -10,33 +10,25 @@ point). Prints a markdown table of the overall moving IoU (raw, V), precision an
 from __future__ import annotations
 
 import argparse
-import json
 import sys
+
+from streammos_jax.evaluation.real_table import load_results
 
 VARIANTS = ("raw", "V")
 
 
 def read_points(specs: list[str]) -> list[tuple[int, dict]]:
   """[(scans, real_table result)] sorted by scans, from `SCANS=FILE` strings."""
-  out = []
+  scans, paths = [], []
   for spec in specs:
     if "=" not in spec:
       raise ValueError(f"{spec}: expected SCANS=FILE")
     n, path = spec.split("=", 1)
     if not n.strip().isdigit():
       raise ValueError(f"{spec}: SCANS must be a whole number")
-    try:
-      with open(path) as f:
-        result = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-      raise ValueError(f"{path}: cannot read a real_table JSON ({e})") from None
-    if "moving_iou" not in result:
-      raise ValueError(f"{path}: no moving_iou (a real_table --json file with labelled scans?)")
-    out.append((int(n), result))
-  seqs = {tuple(r["sequences"]) for _, r in out}
-  if len(seqs) > 1:
-    raise ValueError(f"the points were measured on different sequences: {sorted(seqs)}")
-  return sorted(out, key=lambda p: p[0])
+    scans.append(int(n))
+    paths.append(path)
+  return sorted(zip(scans, load_results(paths)), key=lambda p: p[0])
 
 
 def markdown(points: list[tuple[int, dict]]) -> str:

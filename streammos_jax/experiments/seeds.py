@@ -10,19 +10,18 @@ of each variant. Prints markdown.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import numpy as np
+
+from streammos_jax.evaluation.real_table import load_results
 
 VARIANTS = ("raw", "V", "VI")
 
 
 def summarize(results: list[dict]) -> dict:
-  """{variant: {"iou"|"precision"|"recall": (mean, sd, min, max)}} over the results."""
-  seqs = {tuple(r["sequences"]) for r in results}
-  if len(seqs) > 1:
-    raise ValueError(f"the results were measured on different sequences: {sorted(seqs)}")
+  """{variant: {"iou"|"precision"|"recall": (mean, sd, min, max)}} over results measured on the
+  same sequences (`load_results`)."""
   out = {}
   for v in VARIANTS:
     if not all(v in r.get("moving_iou", {}) for r in results):
@@ -50,16 +49,8 @@ def main(argv: list[str] | None = None) -> int:
                               description=__doc__.splitlines()[0])
   p.add_argument("files", nargs="+", metavar="REAL_TABLE.json")
   args = p.parse_args(argv)
-  results = []
   try:
-    for path in args.files:
-      try:
-        with open(path) as f:
-          results.append(json.load(f))
-      except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: cannot read a real_table JSON ({e})") from None
-      if "moving_iou" not in results[-1]:
-        raise ValueError(f"{path}: no moving_iou (a real_table --json file with labelled scans?)")
+    results = load_results(args.files)
     print(markdown(summarize(results), len(results)))
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)
