@@ -34,7 +34,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                  help="4-flip test-time augmentation, --no-tta to turn it off (default: the config's eval.tta)")
   p.add_argument("--max-frames", type=int, default=-1, help="stop after this many frames (smoke runs)")
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                 help="override a config value, e.g. --set eval.memory_frames=4 (repeatable)")
+                 help="override a config value, e.g. --set eval.vote_frames=4 (repeatable)")
   p.add_argument("--no-progress", action="store_true")
   return p.parse_args(argv)
 

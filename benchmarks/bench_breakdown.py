@@ -229,8 +229,8 @@ def _min_time(fn, repeats: int) -> float:
 def breakdown(cfg_name: str, repeats: int, profile_runs: int, tmp: str, cpu_library: str = "eigen") -> dict:
   import bench_voting as bv
   from streammos_jax.data.dataset import SemanticKittiSequences
-  from streammos_jax.evaluation import voting
-  from streammos_jax.evaluation.inference import _flip_window, make_eval_step
+  from streammos_jax.voting import long_term as voting
+  from streammos_jax.segment.network import flip_window as _flip_window, make_eval_step
   from streammos_jax.model import streammos as model
   cfg = small.get_config() if cfg_name == "small" else streammos_v.get_config()
   cfg.model.head2 = True
@@ -264,7 +264,7 @@ def breakdown(cfg_name: str, repeats: int, profile_runs: int, tmp: str, cpu_libr
   secs, flops, xla_flops = profile_parts(step, args, profile_runs)
   # Voting on the same frame, M = 8 (noisy-truth predictions of frames 0-8).
   frames = bv._frames(root, seq, 9, cfg, blobs)
-  mem = voting.LongTermMemory(cfg.eval.memory_frames)
+  mem = voting.LongTermMemory(cfg.eval.vote_frames)
   for f in frames[:8]:
     bv._refine(voting, mem, f, cfg, instance=False)
   copies = [copy.deepcopy(mem) for _ in range(repeats)]
@@ -360,7 +360,7 @@ def _dw_taps(x, k, g):
 
 
 def micro(points: int, convs: bool = True) -> None:
-  """The measurements behind the issue-13 changes (docs/SPEED.md), before and after formulations."""
+  """The measurements behind the CPU speed changes (docs/SPEED.md), before and after formulations."""
   import jax.numpy as jnp
   from streammos_jax.model import projections as pj
   rng = np.random.default_rng(0)
@@ -394,7 +394,7 @@ def micro(points: int, convs: bool = True) -> None:
     co = jnp.asarray(np.stack([rng.uniform(-1, h + 1, points), rng.uniform(-1, w + 1, points)], -1)[None],
                      jnp.float32)
 
-    def einsum_gather(grid, coords):   # the formulation before issue 13: a batched dot, K = 4
+    def einsum_gather(grid, coords):   # the earlier formulation: a batched dot, K = 4
       def one(g_, c_):
         idx, wts = pj.bilinear_corners(c_, h, w, True)
         return jnp.einsum("pkc,pk->pc", jnp.take(g_.reshape(h * w, ch), idx, axis=0, mode="clip"), wts)

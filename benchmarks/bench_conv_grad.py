@@ -10,7 +10,7 @@
    the weight gradient by XLA and by the kernel (model/cpu_kernels.cc), the input gradient by
    XLA and by conv_grad (the dot for 1x1, per-parity convolutions for strided ones, else XLA's
    own), ms (min of --repeats) with GFLOP/s, and the kernel's dW GFLOP/s as a share of the
-   forward's (issue 13's target: >= 60 %). The largest relative difference of the two dW is
+   forward's (the target: >= 60 %). The largest relative difference of the two dW is
    printed too.
 2. The jitted train step (`training.train_step`, built as train_loop builds it, YNNPACK off,
    on one fixed random batch of the config's shapes), traced twice in one process: with

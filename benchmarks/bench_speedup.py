@@ -80,10 +80,15 @@ def side(pkg: str, cfg_pkg: str, name: str, root: str, seq: str):
   cfg = importlib.import_module(f"{cfg_pkg}.{'small' if name == 'small' else 'streammos_v'}").get_config()
   cfg.model.head2 = True
   model = importlib.import_module(f"{pkg}.model.streammos")
-  inference = importlib.import_module(f"{pkg}.evaluation.inference")
+  try:                                  # the step's home since the Segmenter, and before it
+    inference = importlib.import_module(f"{pkg}.segment.network")
+    flip = inference.flip_window
+  except ModuleNotFoundError:
+    inference = importlib.import_module(f"{pkg}.evaluation.inference")
+    flip = inference._flip_window
   ds = importlib.import_module(f"{pkg}.data.dataset").SemanticKittiSequences(root, [seq], cfg)
   w = ds.window(seq, 8, mode="eval")
-  window = inference._flip_window(w, cfg, False)     # as evaluation feeds the network
+  window = flip(w, cfg, False)           # as evaluation feeds the network
   v = model.init_variables(cfg, jax.random.PRNGKey(0), window)
   variables = {"params": v["params"], "batch_stats": v.get("batch_stats", {})}
   state = {"memory": model.initial_memory(variables["params"], cfg, 1), "out": None,
@@ -108,7 +113,7 @@ def side(pkg: str, cfg_pkg: str, name: str, root: str, seq: str):
 
 def main() -> None:
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  ap.add_argument("--before", default="2af36df", help="the earlier commit (default: before issue 13's model work)")
+  ap.add_argument("--before", default="2af36df", help="the earlier commit (default: before the CPU speed work on the model)")
   ap.add_argument("--only", choices=["small", "paper"], default=None)
   ap.add_argument("--repeats", type=int, default=10, help="timed calls per side (alternating)")
   a = ap.parse_args()

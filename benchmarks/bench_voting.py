@@ -7,13 +7,13 @@
 Each row streams one sequence with M = 8 memory frames: frames 0-7 fill the memory, then the next
 `--frames` frames are timed as evaluation's `refine` does them (memory.get, voxel_vote, then
 instance_vote on its output, then memory.push of the raw labels), with the frozen reference
-("before") and streammos_jax.evaluation.voting ("after") on a copy of the same memory, each frame
+("before") and streammos_jax.voting.long_term ("after") on a copy of the same memory, each frame
 `--repeats` times (minimum kept; the median over frames is printed). Labels are checked equal.
 Predictions are noisy truth: 3 % of the MOS and movable labels flipped, points outside the crop
 (and 2 % at random) unlabelled, plus 3 random movable blobs on simulated frames.
 `network ms`: the small model's jitted eval step (random init, head 2 on) on the window that the
 small config's data layer builds for the same frame (min of 3 after a warm-up).
-The "after" kernels are compiled with numba (evaluation/voting_kernels*.py): the first frame's
+The "after" kernels are compiled with numba (voting/kernels*.py): the first frame's
 wall time (compilation, or loading them from numba's on-disk cache) is printed apart, never
 counted in the table.
 """
@@ -37,7 +37,7 @@ import reference_voting  # noqa: E402
 from helpers import fake_predictions  # noqa: E402
 from configs import small, streammos_v  # noqa: E402
 from streammos_jax.data import kitti_io, label_maps  # noqa: E402
-from streammos_jax.evaluation import voting  # noqa: E402
+from streammos_jax.voting import long_term as voting  # noqa: E402
 
 REAL = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "..", "shared", "data",
                     "semantickitti-mini")
@@ -73,7 +73,7 @@ def _refine(lib, memory, frame, cfg, instance: bool):
 def first_call_s(frames, cfg) -> float:
   """Wall seconds of the very first refine (memory of 2 frames, instance voting on) in this
   process: numba compiles the kernels here, or loads them from its cache."""
-  mem = voting.LongTermMemory(cfg.eval.memory_frames)
+  mem = voting.LongTermMemory(cfg.eval.vote_frames)
   for f in frames[:2]:
     _refine(voting, mem, f, cfg, instance=False)
   t0 = time.perf_counter()
@@ -83,12 +83,12 @@ def first_call_s(frames, cfg) -> float:
 
 def bench_case(frames, cfg, timed: int, repeats: int) -> dict:
   """ms per frame (median over the timed frames of the min over repeats) for V and V+I."""
-  mems = {lib: lib.LongTermMemory(cfg.eval.memory_frames) for lib in (reference_voting, voting)}
-  for f in frames[:cfg.eval.memory_frames]:
+  mems = {lib: lib.LongTermMemory(cfg.eval.vote_frames) for lib in (reference_voting, voting)}
+  for f in frames[:cfg.eval.vote_frames]:
     for lib, mem in mems.items():
       _refine(lib, mem, f, cfg, instance=False)
   res = {(lib, inst): [] for lib in mems for inst in (False, True)}
-  for f in frames[cfg.eval.memory_frames:cfg.eval.memory_frames + timed]:
+  for f in frames[cfg.eval.vote_frames:cfg.eval.vote_frames + timed]:
     for inst in (False, True):
       outs = {}
       for lib, mem in mems.items():
@@ -104,7 +104,7 @@ def bench_case(frames, cfg, timed: int, repeats: int) -> dict:
     for lib, mem in mems.items():
       _refine(lib, mem, f, cfg, instance=False)
   return {"points": int(np.median([len(f[1]) for f in frames])),
-          "mem": sum(len(f[1]) for f in frames[:cfg.eval.memory_frames]),
+          "mem": sum(len(f[1]) for f in frames[:cfg.eval.vote_frames]),
           **{(lib.__name__.split(".")[-1], inst): statistics.median(v) for (lib, inst), v in res.items()}}
 
 
@@ -115,7 +115,7 @@ def network_ms(root, seq, idx) -> tuple[float, int]:
   """The small model's eval step (head 2) on the small config's window for this frame."""
   import jax
   from streammos_jax.data.dataset import SemanticKittiSequences
-  from streammos_jax.evaluation.inference import _flip_window, make_eval_step
+  from streammos_jax.segment.network import flip_window as _flip_window, make_eval_step
   from streammos_jax.model import streammos as model
   cfg = small.get_config()
   cfg.model.head2 = True

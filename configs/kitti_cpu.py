@@ -22,11 +22,11 @@ it began (cross-entropy 1.38 at step 20, 1.21 at 108) and a simulated-val moving
 the kitti model costs the small model's training (~16-57 min here) plus its own.
 
 Measured: a stage-1 step (B = 4, T = 3, 20k points) took 13.3 s on this CPU with nothing else
-running before issue 13's CPU library switch (`--config.train.max_steps=5`, steps 2-5), so one
+running before the CPU library switch (`--config.train.max_steps=5`, steps 2-5), so one
 epoch (9 x 48 runs / 4 = 108 steps) is about 24 min; the fresh seed-0 run took 2340 s wall, ~540 s
 of it paused for benchmarks (validation included, other jobs sharing the CPU). The fine-tuned
 runs and their real-data result: docs/RESULTS.md, "Real SemanticKITTI scans". With the CPU
-convolution gradients of issue 13 (model/conv_grad.py; docs/SPEED.md section 5) the step on a
+convolution gradients (model/conv_grad.py; docs/SPEED.md section 5) the step on a
 fixed random batch of these shapes takes 9.35 s min / 9.56 s median against 10.70 / 13.48 s
 before, in one alternating run (`python benchmarks/bench_conv_grad.py --only kitti_cpu`).
 """

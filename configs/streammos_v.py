@@ -116,15 +116,17 @@ def get_config() -> ml_collections.ConfigDict:
   c.eval = ml_collections.ConfigDict()
   c.eval.split = "val"
   c.eval.tta = True                   # 4 flips, softmax averaged, in val and test [code]
-  c.eval.reset_memory = "never"       # feature memory runs on across sequences [code]; "sequence": ours
   c.eval.raw_label = "argmax3"        # argmax over all three classes [code]; "static_moving": ours
-  c.eval.ibv_counts = "raw"           # instance voting counts the raw current labels [code]; "voted": ours
-  c.eval.memory_frames = 8            # M, long-term voting window
-  c.eval.memory_stores = "raw"        # raw | refined
+  # The network's short-term feature memory:
+  c.eval.feature_memory_reset = "never"   # runs on across sequences [code]; "sequence": restarted (ours)
+  c.eval.feature_memory_reset_every = -1  # >0 also restarts it every k frames (memory probes)
+  # Long-term voting over the last M predictions (its own memory of labelled points):
+  c.eval.vote_frames = 8              # M
+  c.eval.vote_stores = "raw"          # what enters it: raw labels [code] | refined (the voted labels)
   c.eval.voxel_size = (100.0 / 512, 100.0 / 512, 0.2)
+  c.eval.ibv_counts = "raw"           # instance voting counts the raw current labels [code]; "voted": ours
   c.eval.dbscan_eps = 0.3
   c.eval.dbscan_min_samples = 5
   c.eval.min_cluster_points = 30
   c.eval.box_bottom_raise = 0.2
-  c.eval.reset_memory_every = -1      # >0 resets the feature memory every k frames (memory probes)
   return c

@@ -30,8 +30,8 @@ DEFAULT = "eigen"
 
 
 def library_of(config) -> str:
-  """The config's CPU library (configs written before the switch existed: the default)."""
-  lib = config.get("cpu_library", DEFAULT) if hasattr(config, "get") else DEFAULT
+  """The config's CPU library (`cpu_library`)."""
+  lib = config.cpu_library
   if lib not in CPU_LIBRARIES:
     raise ValueError(f"cpu_library={lib!r}: expected one of {sorted(CPU_LIBRARIES)}")
   return lib
@@ -61,3 +61,15 @@ def _supported(items: tuple) -> bool:
     warnings.warn(f"XLA:CPU options {dict(items)} not accepted by jaxlib {jax.__version__} "
                   f"({str(e).splitlines()[0][:120]}); using XLA's defaults", stacklevel=2)
     return False
+
+
+def enable_compilation_cache() -> None:
+  """A persistent XLA cache (JAX_COMPILATION_CACHE_DIR, else ~/.cache/streammos-jax/xla): a resumed
+  or repeated run skips the minute of compilation that the network costs on a CPU."""
+  import os
+  from absl import logging as absl_logging
+  absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every save at INFO
+  cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(
+      os.path.expanduser("~"), ".cache", "streammos-jax", "xla")
+  jax.config.update("jax_compilation_cache_dir", cache)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

@@ -1,4 +1,4 @@
-"""Records what the network computed before the issue-13 speed work (tests/test_speed_paths.py).
+"""Records what the network computed before the CPU speed work (tests/test_speed_paths.py).
 
     cd <checkout of commit 2af36df> && python /path/to/tests/record_speed_golden.py OUT.npz
 

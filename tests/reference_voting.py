@@ -1,4 +1,4 @@
-# FROZEN reference: streammos_jax/evaluation/voting.py as it was before the speed work (issue 13),
+# FROZEN reference: streammos_jax/voting/long_term.py as it was before the speed work,
 # verbatim below (only these comment lines were added). Do not edit or "improve" it:
 # tests/test_voting_speed.py checks that the current voting module gives exactly these labels,
 # and benchmarks/bench_voting.py times it as the "before" column.

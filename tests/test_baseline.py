@@ -4,14 +4,25 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import types
+
 from streammos_jax.data import features
 from streammos_jax.data.dataset import SemanticKittiSequences
+from streammos_jax.data.frames import kitti_frames
 from streammos_jax.evaluation import baseline, metric, run
+from streammos_jax.segment import Segmenter
 
 
 def _results(config, root, seqs, threshold, **kw):
+  """(dataset, per frame: the predictor's output with the frame's seq, idx and truth)."""
   ds = SemanticKittiSequences(root, seqs, config)
-  return ds, list(baseline.baseline_predictions(config, ds, threshold, **kw))
+  seg = Segmenter(config, predictor=baseline.BaselinePredictor(config, threshold, **kw))
+  out = []
+  for frame, _ in seg.stream(kitti_frames(root, seqs)):
+    p = seg.last.prediction
+    out.append(types.SimpleNamespace(seq=frame.seq, idx=frame.idx, raw_N=p.raw_N, probs_Nx3=p.probs_Nx3,
+                                     movable_N=p.movable_N, truth_N=frame.truth_N, net_ms=p.net_ms))
+  return ds, out
 
 
 def test_moving_car_is_moving_static_is_static(tiny_root, tiny_config):
@@ -66,13 +77,13 @@ def test_offsets_clamp_at_sequence_start(tiny_root, tiny_config):
 
 
 def test_select_threshold_picks_best_candidate(tiny_root, tiny_config):
-  ds = SemanticKittiSequences(tiny_root, ["00", "01"], tiny_config)
   cands = (2.0, 0.05, 0.3)
-  best, scores = baseline.select_threshold(tiny_config, ds, cands, past_frames=1)
+  best, scores = baseline.select_threshold(tiny_config, kitti_frames(tiny_root, ["00", "01"]), cands,
+                                           past_frames=1)
   assert set(scores) == set(cands)
   for t in cands:   # the one-pass scores equal scoring each threshold's predictions
     conf = sum(metric.confusion(r.raw_N, r.truth_N)
-               for r in baseline.baseline_predictions(tiny_config, ds, t, past_frames=1))
+               for r in _results(tiny_config, tiny_root, ["00", "01"], t, past_frames=1)[1])
     assert scores[t] == pytest.approx(metric.moving_iou(conf))
   # Static points coincide exactly and the car moves 0.5 m per frame: 2 m finds nothing moving.
   assert scores[2.0] == 0.0
@@ -81,8 +92,7 @@ def test_select_threshold_picks_best_candidate(tiny_root, tiny_config):
 
 
 def test_through_the_evaluation(tiny_root, tiny_config):
-  ds = SemanticKittiSequences(tiny_root, ["00"], tiny_config)
-  out = run.evaluate(tiny_config, None, ds, progress=False,
-                     results=baseline.baseline_predictions(tiny_config, ds, 0.1))
+  seg = Segmenter(tiny_config, predictor=baseline.BaselinePredictor(tiny_config, 0.1))
+  out = run.evaluate(seg, kitti_frames(tiny_root, ["00"]), progress=False)
   assert out["frames"] == 6 and set(out["moving_iou"]) == {"raw", "V"}
   assert out["moving_iou"]["raw"] > 0.7

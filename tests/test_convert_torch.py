@@ -110,7 +110,7 @@ def test_wrong_shapes_and_other_configs_are_one_line_errors(paper_config, author
 @needs_ref
 def test_cli_writes_a_workdir_that_evaluation_loads(tmp_path, paper_config):
   from streammos_jax.convert_torch.__main__ import main
-  from streammos_jax.evaluation.checkpoint_loading import load_model
+  from streammos_jax.checkpoint.loading import load_model
   out = str(tmp_path / "authors")
   assert main(["--state-dict", os.path.join(REF, "state_dict_stage1.npz"), "--stage", "1",
                "--out", out]) == 0

@@ -132,8 +132,8 @@ def test_geometric_draw_applied_to_all_frames_and_windows(tiny_root, tiny_config
   ds = SemanticKittiSequences(tiny_root, ["00"], tiny_config)
   draw = augment.draw_geometric(np.random.default_rng(3), tiny_config.data.augment)
   draw.jitter_std = 0.0
-  plain = ds._build_run("00", [2, 3], "eval", None, None, [])
-  aug = ds._build_run("00", [2, 3], "eval", None, draw, [])
+  plain = ds._build_run("00", [2, 3], np.random.default_rng(0), None, [])   # same resampling draws
+  aug = ds._build_run("00", [2, 3], np.random.default_rng(0), draw, [])
   n = plain["valid_FxP"][0, 0].sum()
   want = plain["feats_FxPx7"][..., :n, :3] @ draw.matrix_4x4[:3, :3].T + draw.matrix_4x4[:3, 3]
   np.testing.assert_allclose(aug["feats_FxPx7"][..., :n, :3], want, atol=1e-3)
@@ -199,12 +199,11 @@ def test_copy_paste_in_train_sample(tiny_root, tiny_config):
                                  ds._frame(seq, last).sem_N, 6, ds.grid, 0.3,
                                  np.random.default_rng(0))
   assert len(objs) >= 1
-  run = ds._build_run(seq, positions, "eval", None, None, objs)
-  base = ds._build_run(seq, positions, "eval", None, None, [])
-  assert (run["valid_FxP"].sum(-1) != base["valid_FxP"].sum(-1)).any()
-  pasted = (run["index_P"] == -1) & run["valid_FxP"][:, 0]  # pasted points carry index -1
-  assert pasted.any() and not ((base["index_P"] == -1) & base["valid_FxP"][:, 0]).any()
-  np.testing.assert_array_equal(np.unique(run["movable_P"][pasted]), [2])
+  run = ds._build_run(seq, positions, np.random.default_rng(0), None, objs)
+  base = ds._build_run(seq, positions, np.random.default_rng(0), None, [])
+  assert not np.array_equal(run["feats_FxPx7"], base["feats_FxPx7"])
+  # pasted objects are movable vehicles: more movable points are sampled with them than without
+  assert (run["movable_P"] == 2).sum() > (base["movable_P"] == 2).sum()
   s = ds.train_sample(2, np.random.default_rng(5))
   assert s["feats_TxFxPx7"].shape[0] == 2
 

@@ -12,10 +12,11 @@ import pytest
 from conftest import sample_root
 from helpers import run_cli
 from streammos_jax.data import kitti_io
-from streammos_jax.data.dataset import SemanticKittiSequences
-from streammos_jax.evaluation.checkpoint_loading import load_model
+from streammos_jax.checkpoint.loading import load_model
+from streammos_jax.data.frames import kitti_frames
 from streammos_jax.evaluation.run import evaluate
-from streammos_jax.training.train_step import example_window
+from streammos_jax.model.streammos import example_window
+from streammos_jax.segment import Segmenter
 
 
 @pytest.fixture(scope="module")
@@ -45,8 +46,7 @@ def test_evaluate_cli_writes_one_label_per_point(trained, tiny_root, tmp_path):
 
 def test_stage1_checkpoint_gives_raw_and_v(trained):
   config, variables, stage, _ = load_model(trained, stage=1)
-  ds = SemanticKittiSequences(config.data.root, ["00"], config)
-  result = evaluate(config, variables, ds, progress=False)
+  result = evaluate(Segmenter(config, variables), kitti_frames(config.data.root, ["00"]), progress=False)
   assert stage == 1 and set(result["moving_iou"]) == {"raw", "V"}
   assert result["timing_ms"]["network_median"] > 0 and result["timing_ms"]["voting_median"] >= 0
 
@@ -102,9 +102,9 @@ def test_real_sample_one_label_per_input_point(tmp_path):
   config.grid.crop_min, config.grid.crop_max = (-50.0, -50.0, -4.0), (50.0, 50.0, 2.0)
   config.sensor.fov_up_deg, config.sensor.fov_down_deg = 3.0, -25.0
   variables = jax.jit(lambda r: model.init_variables(config, r, example_window(config)))(jax.random.PRNGKey(0))
-  ds = SemanticKittiSequences(sample_root(), ["00"], config)
   out = str(tmp_path / "pred")
-  result = evaluate(config, variables, ds, out_dir=out, progress=False)
+  result = evaluate(Segmenter(config, variables), kitti_frames(sample_root(), ["00"]), out_dir=out,
+                    progress=False)
   assert result["frames"] == 10 and result["labelled"] and result["pad_sizes"] == [131_072]
   for idx in range(10):
     n = kitti_io.read_scan(kitti_io.scan_path(os.path.join(sample_root(), "sequences", "00"), idx)).shape[0]
@@ -129,27 +129,34 @@ def _shrunk_root(tiny_root: str, tmp_path) -> str:
 def test_scans_larger_than_eval_points_use_buckets(trained, tiny_root, tmp_path):
   """Scans above data.eval_points are padded to buckets (here 384 and 256 for eval_points 100):
   no error, one compilation per bucket, and the same per-point labels as one large pad size."""
-  from streammos_jax.evaluation.inference import make_eval_step, num_compilations
+  from streammos_jax.segment.network import make_eval_step, num_compilations
+
+  class Keep:   # a sink that keeps every frame's prediction and labels
+    def __init__(self):
+      self.frames = []
+
+    def add(self, frame, labels, seg):
+      self.frames.append((seg.last.prediction, labels, frame))
+
   root = _shrunk_root(tiny_root, tmp_path)
   config, variables, _, _ = load_model(trained)
   runs = {}
   for eval_points in (100, 1024):
     config.data.eval_points = eval_points
-    ds = SemanticKittiSequences(root, ["00"], config)
-    step_fn, frames = make_eval_step(config), []
-    result = evaluate(config, variables, ds, progress=False, step_fn=step_fn,
-                      on_frame=lambda res, labels: frames.append((res, labels)))
-    runs[eval_points] = (result, frames, num_compilations(step_fn))
+    step_fn, keep = make_eval_step(config), Keep()
+    result = evaluate(Segmenter(config, variables, step_fn=step_fn), kitti_frames(root, ["00"]),
+                      progress=False, sinks=[keep])
+    runs[eval_points] = (result, keep.frames, num_compilations(step_fn))
   (res_b, frames_b, comp_b), (res_l, frames_l, comp_l) = runs[100], runs[1024]
   assert res_b["pad_sizes"] == [256, 384] and res_l["pad_sizes"] == [1024]
-  assert [f.pad_points for f, _ in frames_b] == [384] * 5 + [256]   # frame 4 still holds scan 2
+  assert [f.pad_points for f, _, _ in frames_b] == [384] * 5 + [256]   # frame 4 still holds scan 2
   assert comp_b == 2 and comp_l == 1
-  for (fb, lb), (fl, ll) in zip(frames_b, frames_l):
+  for (fb, lb, frame), (fl, ll, _) in zip(frames_b, frames_l):
     np.testing.assert_allclose(fb.probs_Nx3, fl.probs_Nx3, atol=1e-5)
     np.testing.assert_array_equal(fb.movable_N, fl.movable_N)
     for v in ("raw", "V", "VI"):
       np.testing.assert_array_equal(lb[v], ll[v])
-    assert fb.sem_N is not None and fb.sem_N.shape == fb.truth_N.shape
+    assert frame.semantic_N is not None and frame.semantic_N.shape == frame.truth_N.shape
   assert res_b["moving_iou"] == res_l["moving_iou"]
 
 

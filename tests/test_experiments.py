@@ -68,14 +68,14 @@ def test_eval_only_variants_share_the_network(tiny_root):
 
 
 def test_tables_are_config_overrides(tiny_root):
-  from streammos_jax import cli
+  from streammos_jax.errors import ConfigError
   base = tiny_train_config(tiny_root)
   for name, table in variants.TABLES.items():
     assert len({v.name for v in table}) == len(table), name
     assert sum(v.default for v in table) == 1, name
     for v in table:
       runner.variant_config(base, v)   # every override names a real key
-  with pytest.raises(cli.ConfigError):
+  with pytest.raises(ConfigError):
     runner.variant_config(base, Variant("bad", ("model.nope=1",)))
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from conftest import REPO_ROOT, sample_root
 from helpers import run_cli
-from streammos_jax.evaluation.checkpoint_loading import load_model
+from streammos_jax.checkpoint.loading import load_model
 from streammos_jax.evaluation.real_table import format_markdown, real_table
 
 MINI = os.path.join(REPO_ROOT, "..", "shared", "data", "semantickitti-mini")

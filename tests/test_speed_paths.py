@@ -1,4 +1,4 @@
-"""The issue-13 speed work changes no output by more than float32 rounding (1e-5).
+"""The CPU speed work changes no output by more than float32 rounding (1e-5).
 
 `tests/data/speed_golden.npz` holds what the network computed before the change (commit
 2af36df, recorded by tests/record_speed_golden.py): the paper config with the authors' parity

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import filecmp
+import json
 import os
+import warnings
 
 import numpy as np
 import pytest
@@ -10,7 +12,7 @@ from scipy.spatial import cKDTree
 
 from streammos_jax.data import kitti_io
 from streammos_jax.synthetic import __main__ as cli
-from streammos_jax.synthetic import simulate, world
+from streammos_jax.synthetic import simulate, source, world
 
 FRAMES = 12
 SPLITS = {"train": ["00", "01", "02", "03"], "val": ["04"], "test": ["05"]}
@@ -133,6 +135,59 @@ def test_deterministic_and_prefix_stable(small_root, tmp_path):
       assert filecmp.cmp(os.path.join(a, name), os.path.join(small_root, name), shallow=False)
   name = os.path.join("sequences", "04", "velodyne", "000000.bin")
   assert not filecmp.cmp(os.path.join(a, name), os.path.join(c, name), shallow=False)
+
+
+def _files(root: str) -> list[str]:
+  """Every file under root/sequences, as paths relative to root."""
+  return sorted(os.path.relpath(os.path.join(d, f), root)
+                for d, _, fs in os.walk(os.path.join(root, "sequences")) for f in fs)
+
+
+def test_parallel_generate_after_jax_matches_serial(tmp_path):
+  """Workers start safely once JAX has run in this process (no fork of the multithreaded
+  parent: JAX warns at every os.fork) and write the same bytes as a single process."""
+  import jax.numpy as jnp
+  assert float(jnp.arange(4.0).sum()) == 6.0               # JAX's runtime and threads are up
+  assert simulate.START_METHOD != "fork"
+  a, b = str(tmp_path / "a"), str(tmp_path / "b")
+  with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    simulate.generate(a, "small", seed=0, frames=3, sequences=["00", "01"], workers=2)
+  assert not [w for w in caught if "fork" in str(w.message)], [str(w.message) for w in caught]
+  simulate.generate(b, "small", seed=0, frames=3, sequences=["00", "01"], workers=1)
+  names = _files(a)
+  assert names == _files(b) and len(names) == 2 * (2 * 3 + 3)
+  for name in names:
+    assert filecmp.cmp(os.path.join(a, name), os.path.join(b, name), shallow=False), name
+  ja, jb = (json.load(open(os.path.join(r, "synthetic.json"))) for r in (a, b))
+  ja.pop("seconds"), jb.pop("seconds")
+  assert ja == jb
+
+
+def test_simulated_frames_match_generate(tmp_path):
+  """The in-memory source yields exactly what generate writes: scans and labels byte for byte,
+  LiDAR poses as read back from poses.txt + calib.txt (pose drift included)."""
+  for seq, noise in (("04", 0.0), ("05", 0.05)):
+    root = str(tmp_path / seq)
+    simulate.generate(root, "small", seed=0, frames=3, sequences=[seq], pose_noise=noise,
+                      workers=1)
+    d = os.path.join(root, "sequences", seq)
+    poses = kitti_io.read_poses(d)
+    got = list(source.simulated_frames("small", [seq], seed=0, frames=3, pose_noise=noise))
+    assert [(f.seq, f.idx, f.name) for f in got] == [(seq, t, f"{t:06d}") for t in range(3)]
+    for f in got:
+      assert f.points_Nx4.dtype == np.float32 and f.labels_N.dtype == np.uint32
+      with open(kitti_io.scan_path(d, f.idx), "rb") as fh:
+        assert f.points_Nx4.tobytes() == fh.read()
+      with open(kitti_io.label_path(d, f.idx), "rb") as fh:
+        assert f.labels_N.tobytes() == fh.read()
+      assert f.pose_4x4.dtype == np.float64
+      np.testing.assert_allclose(f.pose_4x4, poses[f.idx], atol=1e-6)
+    if noise:                                              # the drift is in the poses
+      exact = [f.pose_4x4 for f in source.simulated_frames("small", [seq], frames=3)]
+      assert np.abs(got[2].pose_4x4[:3, 3] - exact[2][:3, 3]).max() > 1e-3
+  with pytest.raises(ValueError, match="no sequences"):
+    source.simulated_frames("small", ["99"])               # checked before the first frame
 
 
 def test_cli_and_pose_noise(small_root, tmp_path):

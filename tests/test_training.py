@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from helpers import run_cli, tiny_train_config
-from streammos_jax.training import checkpoint as ckpt_lib
+from streammos_jax.checkpoint import store as ckpt_lib
 from streammos_jax.training.train_loop import TrainingError, _plan, train
 
 
@@ -83,7 +83,7 @@ def test_stage2_trains_only_the_movable_head(two_stage_workdir, tiny_root):
 
 def test_stage2_frozen_mode_switch():
   from configs import tiny
-  from streammos_jax.training.train_step import stage_config
+  from streammos_jax.config import stage_config
   c = tiny.get_config()
   assert stage_config(c, 2).model.freeze_stage1 is False        # authors: BN in training mode
   c.stage2.frozen_mode = "inference"
@@ -95,7 +95,8 @@ def test_stage2_frozen_mode_switch():
 
 def _init_head(tiny_root):
   from streammos_jax.training import optim
-  from streammos_jax.training.train_step import create_state, stage_config
+  from streammos_jax.config import stage_config
+  from streammos_jax.training.train_step import create_state
   c = stage_config(tiny_train_config(tiny_root, 2), 2)
   state, _ = create_state(c, 2, optim.lr_schedule(0.1, 2, 2, 0.01, 1, 0.1), jax.random.PRNGKey(c.seed))
   return _leaves({"params": state.params})
@@ -164,7 +165,8 @@ def test_lr_schedule_warmup_and_fractional_decay():
 
 def _state(config, stage: int = 1):
   from streammos_jax.training import optim
-  from streammos_jax.training.train_step import create_state, stage_config
+  from streammos_jax.config import stage_config
+  from streammos_jax.training.train_step import create_state
   c = stage_config(config, stage)
   return create_state(c, stage, optim.lr_schedule(0.1, 2, 2, 0.01, 1, 0.1), jax.random.PRNGKey(c.seed + 7))[0]
 

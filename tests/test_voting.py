@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from streammos_jax.evaluation import voting
+from streammos_jax.voting import long_term as voting
 
 VS = (0.2, 0.2, 0.2)
 LO, HI = (-10.0, -10.0, -4.0), (10.0, 10.0, 2.0)

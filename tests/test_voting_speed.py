@@ -1,7 +1,7 @@
 """The fast voting gives exactly the labels of the frozen reference (tests/reference_voting.py).
 
 Streams of frames through LongTermMemory -> voxel_vote -> instance_vote (on the voxel-voted and
-on the raw labels), once with the reference and once with streammos_jax.evaluation.voting, on the
+on the raw labels), once with the reference and once with streammos_jax.voting.long_term, on the
 simulator's frames, on real scans when ../shared is present (read in place, skipped otherwise),
 and on hand-made edge cases; plus our DBSCAN against scikit-learn's.
 """
@@ -18,8 +18,8 @@ from conftest import REPO_ROOT, sample_root  # noqa: E402
 
 from streammos_jax.data import kitti_io, label_maps  # noqa: E402
 from helpers import fake_predictions  # noqa: E402
-from streammos_jax.evaluation import voting  # noqa: E402
-from streammos_jax.evaluation.dbscan import dbscan_labels  # noqa: E402
+from streammos_jax.voting import long_term as voting  # noqa: E402
+from streammos_jax.voting.dbscan import dbscan_labels  # noqa: E402
 
 PAPER = dict(voxel_size=(100.0 / 512, 100.0 / 512, 0.2), crop_min=(-50.0, -50.0, -4.0), crop_max=(50.0, 50.0, 2.0))
 SMALL = dict(voxel_size=(0.5, 0.5, 0.2), crop_min=(-32.0, -32.0, -4.0), crop_max=(32.0, 32.0, 2.0))
@@ -239,7 +239,7 @@ def test_memory_buffers_reused_only_when_released():
 def test_box_votes_match_brute_force():
   """Owner-grid box votes against a direct count: overlapping boxes, empty ones (bottom above
   the top), bounds equal to point coordinates, NaN and far-away points, labels 0 and 3."""
-  from streammos_jax.evaluation.boxes import box_votes
+  from streammos_jax.voting.boxes import box_votes
   rng = np.random.default_rng(9)
   pts = rng.uniform(-20, 20, size=(20000, 3)).astype(np.float32)
   pts[:10] = np.nan
@@ -292,7 +292,8 @@ def test_numba_kernels_cached(tmp_path):
   import subprocess
   script = (
     "import json, numpy as np\n"
-    "from streammos_jax.evaluation import voting, voting_kernels as K, voting_kernels_dbscan as D\n"
+    "from streammos_jax.voting import long_term as voting\n"
+    "from streammos_jax.voting import kernels as K, kernels_dbscan as D\n"
     "rng = np.random.default_rng(0)\n"
     "xyz = rng.uniform(-3, 3, size=(400, 3)).astype(np.float32)\n"
     "lab = rng.integers(0, 3, size=400).astype(np.int32)\n"

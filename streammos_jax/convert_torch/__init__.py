@@ -41,18 +41,18 @@ def load_state_dict(path: str) -> dict[str, np.ndarray]:
 def convert(state_dict: dict[str, Any], config, stage: int) -> tuple[dict[str, Any], Report]:
   """The state dict as this project's variables for `config` at `stage` (shapes checked)."""
   from streammos_jax.model import streammos as model
-  from streammos_jax.training.train_step import example_window, stage_config
+  from streammos_jax.config import stage_config
   c = stage_config(config, stage)
-  expected = jax.eval_shape(lambda r: model.init_variables(c, r, example_window(c)),
+  expected = jax.eval_shape(lambda r: model.init_variables(c, r, model.example_window(c)),
                             jax.random.PRNGKey(0))
-  fusion_layers = int(c.model.get("fusion_layers", 2))
+  fusion_layers = int(c.model.fusion_layers)
   return convert_state_dict(state_dict, expected, head2=stage == 2, fusion_layers=fusion_layers)
 
 
 def write_workdir(out: str, config, variables: dict[str, Any], stage: int, meta: dict) -> str:
   """Writes `out/stage{N}/latest/0` (orbax) and the configs, as train.py lays out a workdir."""
   import orbax.checkpoint as ocp
-  from streammos_jax.training import checkpoint as ckpt_lib
+  from streammos_jax.checkpoint import store as ckpt_lib
   step_root = os.path.join(os.path.abspath(out), f"stage{stage}", "latest")
   if os.path.isdir(os.path.join(step_root, "0")):
     raise ConversionError(f"{step_root}/0: already exists; choose another --out (nothing was overwritten)")

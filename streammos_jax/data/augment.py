@@ -54,7 +54,7 @@ def identity_draw() -> GeomDraw:
 def draw_geometric(rng: np.random.Generator, aug_cfg) -> GeomDraw:
   """Draws yaw U(+-yaw_deg), flips (p = flip_p each), scale U(scale), shift U(+-shift);
   composed in `aug_cfg.order` (default the authors')."""
-  order = aug_cfg.get("order", "authors")
+  order = aug_cfg.order
   if order not in ORDERS:
     raise ValueError(f"data.augment.order={order!r}; expected one of {ORDERS}")
   yaw = np.deg2rad(rng.uniform(-aug_cfg.yaw_deg, aug_cfg.yaw_deg))
@@ -181,10 +181,10 @@ class LazyBank:
     with self._lock:
       if self._bank is None:
         aug = self._dataset.data_cfg.augment
-        full = aug.get("copy_paste_bank", "full") == "full"   # 'full' [code] | 'sampled' (ours)
+        full = aug.copy_paste_bank == "full"   # 'full' [code] | 'sampled' (ours)
         self._bank = ObjectBank.build(self._dataset, max_objects=-1 if full else 512,
                                       max_frames=-1 if full else 64,
-                                      min_points=int(aug.get("copy_paste_min_points", 10)))
+                                      min_points=int(aug.copy_paste_min_points))
       return self._bank
 
 
@@ -229,12 +229,12 @@ class PasteStyle:
 
   @classmethod
   def from_config(cls, aug_cfg) -> "PasteStyle":
-    if aug_cfg.get("copy_paste_style", "authors") == "ours":
+    if aug_cfg.copy_paste_style == "ours":
       return cls(tuple(MAX_SPEED[k] for k in KINDS), 0.6, "object")
-    balance = aug_cfg.get("copy_paste_draw", "class")
+    balance = aug_cfg.copy_paste_draw
     if balance not in PASTE_DRAWS:
       raise ValueError(f"data.augment.copy_paste_draw={balance!r}; expected one of {PASTE_DRAWS}")
-    return cls(tuple(aug_cfg.get("copy_paste_speeds", AUTHORS_MAX_SPEED)), 1.0, balance)
+    return cls(tuple(aug_cfg.copy_paste_speeds), 1.0, balance)
 
 
 def _draw_object(bank: ObjectBank, style: PasteStyle, rng: np.random.Generator) -> BankObject:

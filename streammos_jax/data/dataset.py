@@ -5,9 +5,8 @@ t with inv(P_t) @ P_{t-n}; at a sequence start, missing predecessors repeat the 
 A training sample is a run of T = data.run_length consecutive windows, oldest first, sharing one
 augmentation draw. Frames without a .label file are allowed (labels 0, has_labels False).
 
-Eval windows are padded to a bucketed size (`eval_pad_size`): `data.eval_points` is the smallest
-bucket, larger scans (a real HDL-64E scan holds ~120k points in the crop) go to the next power of
-two times 1 or 1.5, so the jitted eval step compiles once per bucket and no scan is refused.
+Eval windows are the Segmenter's (`data.window.eval_window`, padded to a bucketed point count),
+built here from the sequence's files, with the current frame's labels added.
 """
 from __future__ import annotations
 
@@ -19,28 +18,8 @@ import threading
 import numpy as np
 
 from streammos_jax.data import augment, features, kitti_io, label_maps
-
-
-def eval_pad_size(num_points: int, min_points: int) -> int:
-  """Pad size of an eval window holding `num_points` points in a frame (its largest frame).
-
-  `min_points` (data.eval_points) when they fit, else the smallest 2^k or 1.5 * 2^k at least
-  `num_points`: few distinct shapes (one compilation each), at most 1.5x padding.
-  """
-  min_points, num_points = max(int(min_points), 1), int(num_points)
-  if num_points <= min_points:
-    return min_points
-  k = max(int(num_points - 1).bit_length() - 1, 0)   # 2^k < num_points <= 2^(k+1)
-  return 3 << (k - 1) if k >= 1 and (3 << (k - 1)) >= num_points else 1 << (k + 1)
-
-
-@dataclasses.dataclass
-class _Sequence:
-  name: str
-  path: str
-  indices: list[int]            # frame numbers, sorted
-  poses_Sx4x4: np.ndarray       # LiDAR frame, indexed by frame number
-  labelled: set[int]
+from streammos_jax.data.frames import SequenceInfo, open_sequence
+from streammos_jax.data.window import ScanFrame, eval_pad_size, eval_window  # noqa: F401 (eval_pad_size: API)
 
 
 @dataclasses.dataclass
@@ -69,7 +48,7 @@ class SemanticKittiSequences:
     self.data_cfg = config.data
     self.num_past = int(config.data.num_past_frames)
     self.run_length = int(config.data.run_length)
-    self._seqs: dict[str, _Sequence] = {}
+    self._seqs: dict[str, SequenceInfo] = {}
     for seq in sequences:
       seq = str(seq)
       self._seqs[seq] = self._open_sequence(seq)
@@ -100,18 +79,8 @@ class SemanticKittiSequences:
 
   # --------------------------------------------------------------------------- opening
 
-  def _open_sequence(self, seq: str) -> _Sequence:
-    path = kitti_io.sequence_dir(self.root, seq)
-    indices = kitti_io.list_scans(path)
-    if not indices:
-      raise kitti_io.DataError(f"{os.path.join(path, 'velodyne')}: no .bin scans")
-    poses = kitti_io.read_poses(path)
-    if poses.shape[0] < indices[-1] + 1:
-      raise kitti_io.DataError(
-          f"{os.path.join(path, 'poses.txt')}: has {poses.shape[0]} poses but velodyne/ has "
-          f"{len(indices)} scans (up to {indices[-1]:06d}.bin); need one pose per scan")
-    labelled = {i for i in indices if os.path.isfile(kitti_io.label_path(path, i))}
-    return _Sequence(seq, path, indices, poses, labelled)
+  def _open_sequence(self, seq: str) -> SequenceInfo:
+    return open_sequence(self.root, seq)
 
   # --------------------------------------------------------------------------- raw access
 
@@ -195,13 +164,30 @@ class SemanticKittiSequences:
 
   def window(self, seq: str, idx: int, mode: str = "eval", rng: np.random.Generator | None = None,
              aug: augment.GeomDraw | None = None, pad_to: int | None = None) -> dict:
-    """One window for frame idx: see DESIGN (train: resampled, eval: padded with index_P).
+    """One window for frame idx: see DESIGN (train: resampled; eval: `window.eval_window`, with the
+    frame's mos_P / movable_P labels and has_labels added).
 
-    Eval mode pads every frame of the window to one size, `eval_pad_size` of its largest frame;
-    `pad_to` forces a size at least that (windows that must stack, e.g. a run of them).
+    `pad_to` (eval) forces a size at least the largest frame's (windows that must stack).
     """
-    out = self._build_run(seq, [self._position(seq, idx)], mode, rng, aug, [], pad_to)
-    return {k: v[0] for k, v in out.items()}
+    if mode == "train":
+      out = self._build_run(seq, [self._position(seq, idx)], rng, aug, [])
+      return {k: v[0] for k, v in out.items()}
+    if mode != "eval":
+      raise ValueError(f"mode must be 'train' or 'eval', got {mode!r}")
+    s = self._seqs[seq]
+    pos = self._position(seq, idx)
+    loaded = [self._frame(seq, s.indices[max(pos - n, 0)]) for n in range(self.num_past + 1)]
+    scans = [ScanFrame(fr.xyz_Nx3, fr.remission_N, fr.orig_index_N, fr.num_points,
+                       s.poses_Sx4x4[s.indices[max(pos - n, 0)]]) for n, fr in enumerate(loaded)]
+    out = eval_window(scans, self.config, pad_to, name=kitti_io.scan_path(s.path, idx))
+    keep = out["index_P"] >= 0
+    out["mos_P"] = np.zeros(keep.size, np.int32)
+    out["movable_P"] = np.zeros(keep.size, np.int32)
+    cur = loaded[0]
+    out["mos_P"][:keep.sum()] = cur.mos_N[np.searchsorted(cur.orig_index_N, out["index_P"][keep])]
+    out["movable_P"][:keep.sum()] = cur.movable_N[np.searchsorted(cur.orig_index_N, out["index_P"][keep])]
+    out["has_labels"] = cur.sem_N is not None
+    return out
 
   def train_sample(self, i: int, rng: np.random.Generator) -> dict:
     """Run i: T consecutive training windows (oldest first) with one augmentation draw."""
@@ -220,17 +206,14 @@ class SemanticKittiSequences:
           objects = augment.plan_copy_paste(
               self.object_bank, ref.xyz_Nx3, ref.sem_N, n_obj, self.grid,
               span * aug_cfg.copy_paste_frame_dt, rng, style=augment.PasteStyle.from_config(aug_cfg))
-    out = self._build_run(seq, positions, "train", rng, geom, objects)
+    out = self._build_run(seq, positions, rng, geom, objects)
     return {"feats_TxFxPx7": out["feats_FxPx7"], "valid_TxFxP": out["valid_FxP"],
             "mos_TxP": out["mos_P"], "movable_TxP": out["movable_P"],
             "coords_TxFxPx4": out["coords_FxPx4"]}
 
-  def _build_run(self, seq: str, positions: list[int], mode: str, rng, geom, objects,
-                 pad_to: int | None = None) -> dict:
-    """Windows for the frames at `positions` (oldest first), stacked on a leading axis."""
-    if mode not in ("train", "eval"):
-      raise ValueError(f"mode must be 'train' or 'eval', got {mode!r}")
-    if mode == "train" and rng is None:
+  def _build_run(self, seq: str, positions: list[int], rng, geom, objects) -> dict:
+    """Training windows for the frames at `positions` (oldest first), stacked on a leading axis."""
+    if rng is None:
       rng = np.random.default_rng()
     s = self._seqs[seq]
     ref_pos = positions[-1]
@@ -262,23 +245,12 @@ class SemanticKittiSequences:
           m = geom.matrix_4x4 @ m                    # then the sample's augmentation, then the crop
         xyz = xyz @ m[:3, :3].T.astype(np.float32) + m[:3, 3].astype(np.float32)
         placed[w, n] = (xyz, np.nonzero(features.crop_mask(xyz, self.grid))[0])
-    if mode == "train":
-      P = int(self.data_cfg.points_per_frame)
-    else:
-      most = max(keep.size for _, keep in placed.values())
-      P = eval_pad_size(most, self.data_cfg.eval_points)
-      if pad_to is not None:
-        if int(pad_to) < most:
-          raise ValueError(f"{kitti_io.scan_path(s.path, s.indices[positions[-1]])}: pad_to={pad_to} "
-                           f"is smaller than the {most} points of the window's largest frame")
-        P = int(pad_to)
+    P = int(self.data_cfg.points_per_frame)
     feats = np.zeros((W, F, P, features.NUM_FEATURES), np.float32)
     coords = np.zeros((W, F, P, 4), np.float32)     # host-computed grid coordinates (features.py)
     valid = np.zeros((W, F, P), bool)
     mos_out = np.zeros((W, P), np.int32)
     mov_out = np.zeros((W, P), np.int32)
-    index_out = np.full((W, P), -1, np.int32)
-    num_points, has_labels = [], []
     crop_lo = np.asarray(self.grid.crop_min, np.float32)
     crop_hi = np.nextafter(np.asarray(self.grid.crop_max, np.float32), np.float32(-np.inf))
     for w, p in enumerate(positions):
@@ -286,14 +258,10 @@ class SemanticKittiSequences:
         q = max(p - n, 0)
         fr, _, rem, mos, mov, ind = frames[q]
         xyz, keep = placed[w, n]
-        if mode == "train":
-          if keep.size == 0:
-            continue
-          sel = keep[rng.integers(0, keep.size, P)]
-          valid[w, n] = True
-        else:
-          sel = keep
-          valid[w, n, :sel.size] = True
+        if keep.size == 0:
+          continue
+        sel = keep[rng.integers(0, keep.size, P)]
+        valid[w, n] = True
         pts = xyz[sel]
         if geom is not None and geom.order == "authors":
           # The authors' order: crop (above), jitter, then shift, scale, flips, yaw (augment.py);
@@ -311,15 +279,6 @@ class SemanticKittiSequences:
         if n == 0:
           mos_out[w, :sel.size] = mos[sel]
           mov_out[w, :sel.size] = mov[sel]
-          if mode == "eval":
-            index_out[w, :sel.size] = ind[sel]
-      fr0 = frames[p][0]
-      num_points.append(fr0.num_points)
-      has_labels.append(fr0.sem_N is not None)
     out = {"feats_FxPx7": feats, "valid_FxP": valid, "mos_P": mos_out, "movable_P": mov_out,
            "coords_FxPx4": coords}
-    if mode == "eval":
-      out["index_P"] = index_out
-      out["num_points"] = num_points
-      out["has_labels"] = has_labels
     return out

@@ -46,7 +46,7 @@ def is_simulated(root: str) -> bool:
 
 def train_frames(config) -> dict[str, set[int]] | None:
   """The frames stage 1 may end a run on, or None for all (`data.train_frame_list`)."""
-  choice = str(config.data.get("train_frame_list", "all"))
+  choice = str(config.data.train_frame_list)
   if choice == "all" or is_simulated(config.data.root):
     return None
   return read_frame_list(authors_list_path() if choice == "authors" else choice)

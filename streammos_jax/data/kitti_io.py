@@ -11,10 +11,8 @@ import os
 import numpy as np
 
 from streammos_jax.data import label_maps
+from streammos_jax.errors import DataError  # noqa: F401 (raised here, caught as kitti_io.DataError too)
 
-
-class DataError(ValueError):
-  """Malformed or missing SemanticKITTI input; the message starts with the file path."""
 
 
 def _err(path: str, msg: str) -> DataError:

@@ -68,7 +68,7 @@ class MixedRuns:
 
 def mix_fraction(config) -> float:
   """`data.mix_fraction`: the share of every epoch's samples from `data.mix_root` (0: no mix)."""
-  return float(config.data.get("mix_fraction", 0.0))
+  return float(config.data.mix_fraction)
 
 
 def training_roots(config) -> list[str]:
@@ -79,7 +79,7 @@ def training_roots(config) -> list[str]:
 def split_root(config, split: str) -> str:
   """The folder of a split's sequences: `data.val_root` for val and test when set (configs/kitti_real.py
   trains on real scans and validates on the simulator), else `data.root`."""
-  if split in ("val", "test") and config.data.get("val_root", ""):
+  if split in ("val", "test") and config.data.val_root:
     return config.data.val_root
   return config.data.root
 
@@ -120,7 +120,7 @@ def _frame_list_line(config, runs: dict[str, set[int]], ds: SemanticKittiSequenc
 def open_training_data(config, stage: int) -> TrainingData:
   """The stage's training runs and validation frames, with what was left out said in `lines`."""
   data = config.data
-  policy = str(data.get("missing_sequences", "warn"))
+  policy = str(data.missing_sequences)
   lines = []
   seqs, line = present_sequences(data.root, data.train_sequences, "train", policy)
   lines += [line] if line else []

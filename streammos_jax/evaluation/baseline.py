@@ -1,4 +1,4 @@
-"""A non-learned moving-object baseline scored by the same evaluation as the network (issue 6).
+"""A non-learned moving-object baseline scored by the same evaluation as the network.
 
 A point of scan t (finite, inside the crop) is moving (2) when it lies farther than `threshold_m`
 from every point of each aligned previous scan t-o, o in `offsets`, else static (1); points outside
@@ -30,14 +30,15 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Iterator, Sequence
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from streammos_jax.data import features
+from streammos_jax.data.frames import Frame
 from streammos_jax.evaluation import metric
-from streammos_jax.evaluation.inference import FrameResult
+from streammos_jax.segment.network import Prediction
 
 THRESHOLDS = (0.1, 0.15, 0.2, 0.3, 0.4, 0.6, 0.8, 1.0)
 # Offset sets tried by `--offsets auto` (the network's default N = 2 gives (1, 2)).
@@ -60,56 +61,55 @@ def _check_offsets(offsets: Sequence[int]) -> tuple[int, ...]:
   return out
 
 
-def _frame_distances(config, dataset, offsets: Sequence[int], bound_m: float, max_frames: int = -1
-                     ) -> Iterator[tuple]:
-  """Per frame: (seq, idx, scan_Nx4, pose_4x4, truth_N|None, inside_N, {offset: dist_M}, ms).
+class _DistanceHistory:
+  """KD-trees and poses of the current sequence's scans, by position since the sequence start."""
 
-  dist_M (float64, over the inside points) is the distance to the nearest point of scan t-offset,
-  inf beyond `bound_m`; offsets whose reference is the frame itself (sequence start) are absent.
-  """
-  offsets = _check_offsets(offsets)
-  frames = dataset.frames if max_frames <= 0 else dataset.frames[:max_frames]
-  trees: dict[int, cKDTree | None] = {}   # by position in the current sequence
-  poses: dict[int, np.ndarray] = {}
-  prev_seq, order, position = None, [], {}
-  for seq, idx in frames:
-    if seq != prev_seq:
-      trees.clear()
-      poses.clear()
-      order = dataset.sequence_frames(seq)
-      position = {i: p for p, i in enumerate(order)}
-      prev_seq = seq
-    t0 = time.perf_counter()
-    pos = position[idx]
-    scan_Nx4 = dataset.scan(seq, idx)
-    pose_4x4 = dataset.pose(seq, idx)
+  def __init__(self, offsets: Sequence[int], grid, bound_m: float):
+    self.offsets, self.grid, self.bound_m = _check_offsets(offsets), grid, float(bound_m)
+    self.reset()
+
+  def reset(self) -> None:
+    self.trees: dict[int, cKDTree | None] = {}
+    self.poses: dict[int, np.ndarray] = {}
+    self.pos = -1
+
+  def distances(self, scan_Nx4: np.ndarray, pose_4x4: np.ndarray) -> tuple[np.ndarray, dict]:
+    """(inside_N, {offset: dist_M}) of the next scan: dist_M (float64, over the inside points) is
+    the distance to the nearest point of scan t-offset, inf beyond `bound_m`; offsets whose
+    reference is the scan itself (sequence start) are absent."""
+    self.pos += 1
+    pos = self.pos
     finite_N = np.all(np.isfinite(scan_Nx4), axis=1)
-    trees[pos] = cKDTree(scan_Nx4[finite_N, :3].astype(np.float64)) if finite_N.any() else None
-    poses[pos] = pose_4x4
-    inside_N = features.crop_mask(scan_Nx4[:, :3], config.grid)
+    self.trees[pos] = cKDTree(scan_Nx4[finite_N, :3].astype(np.float64)) if finite_N.any() else None
+    self.poses[pos] = pose_4x4
+    inside_N = features.crop_mask(scan_Nx4[:, :3], self.grid)
     xyz_Mx3 = scan_Nx4[inside_N, :3].astype(np.float64)
     dists: dict[int, np.ndarray] = {}
-    for o in offsets:
+    for o in self.offsets:
       ref = max(pos - o, 0)
-      if ref == pos:
+      tree = self.trees[ref]
+      if ref == pos or tree is None:
         continue
-      if ref not in trees:   # a frame skipped by max_frames or evicted: build it now
-        ref_scan = dataset.scan(seq, order[ref])
-        ok = np.all(np.isfinite(ref_scan), axis=1)
-        trees[ref] = cKDTree(ref_scan[ok, :3].astype(np.float64)) if ok.any() else None
-        poses[ref] = dataset.pose(seq, order[ref])
-      tree = trees[ref]
-      if tree is None:
-        continue
-      m_4x4 = np.linalg.inv(poses[ref]) @ pose_4x4   # current frame -> frame of scan t-o
+      m_4x4 = np.linalg.inv(self.poses[ref]) @ pose_4x4   # current frame -> frame of scan t-o
       q_Mx3 = xyz_Mx3 @ m_4x4[:3, :3].T + m_4x4[:3, 3]
-      d_M, _ = tree.query(q_Mx3, k=1, distance_upper_bound=bound_m, workers=-1)
+      d_M, _ = tree.query(q_Mx3, k=1, distance_upper_bound=self.bound_m, workers=-1)
       dists[o] = d_M
-    for old in [k for k in trees if 0 < k <= pos - offsets[-1]]:
-      del trees[old], poses[old]   # position 0 stays: the fallback reference at a sequence start
-    ms = (time.perf_counter() - t0) * 1e3
-    truth_N = dataset.labels(seq, idx) if dataset.has_labels(seq, idx) else None
-    yield seq, idx, scan_Nx4, pose_4x4, truth_N, inside_N, dists, ms
+    for old in [k for k in self.trees if 0 < k <= pos - self.offsets[-1]]:
+      del self.trees[old], self.poses[old]   # position 0 stays: the fallback reference at a sequence start
+    return inside_N, dists
+
+
+def _frame_distances(config, frames: Iterable[Frame], offsets: Sequence[int], bound_m: float
+                     ) -> Iterator[tuple[Frame, np.ndarray, dict]]:
+  """Per frame of a source: (frame, inside_N, {offset: dist_M}) (see `_DistanceHistory`)."""
+  history = _DistanceHistory(offsets, config.grid, bound_m)
+  prev_seq = None
+  for frame in frames:
+    if frame.seq != prev_seq:
+      history.reset()
+      prev_seq = frame.seq
+    inside, dists = history.distances(frame.points_Nx4, frame.pose_4x4)
+    yield frame, inside, dists
 
 
 def _labels(inside_N: np.ndarray, dists: dict, offsets: Sequence[int], threshold_m: float) -> np.ndarray:
@@ -122,30 +122,37 @@ def _labels(inside_N: np.ndarray, dists: dict, offsets: Sequence[int], threshold
   return raw_N
 
 
-def baseline_predictions(config, dataset, threshold_m: float, past_frames: int | None = None,
-                         max_frames: int = -1, offsets: Sequence[int] | None = None
-                         ) -> Iterator[FrameResult]:
-  """FrameResults of the distance baseline, frame by frame in dataset order (see module doc).
+class BaselinePredictor:
+  """The distance baseline as the Segmenter's predictor (raw labels; no movable head)."""
+  head2 = False
 
-  offsets defaults to 1..N (N = past_frames or config.data.num_past_frames).
-  """
-  offsets = _check_offsets(offsets) if offsets is not None else default_offsets(config, past_frames)
-  for seq, idx, scan, pose, truth, inside, dists, ms in _frame_distances(
-      config, dataset, offsets, float(threshold_m), max_frames):
+  def __init__(self, config, threshold_m: float, offsets: Sequence[int] | None = None,
+               past_frames: int | None = None):
+    """offsets defaults to 1..N (N = past_frames or config.data.num_past_frames)."""
+    self.offsets = _check_offsets(offsets) if offsets is not None else default_offsets(config, past_frames)
+    self.threshold_m = float(threshold_m)
+    self._history = _DistanceHistory(self.offsets, config.grid, self.threshold_m)
+
+  def prepare(self, points_Nx4: np.ndarray, pose_4x4: np.ndarray, new_sequence: bool, name: str = ""):
+    return points_Nx4, pose_4x4, new_sequence
+
+  def predict(self, prep) -> Prediction:
+    points_Nx4, pose_4x4, new_sequence = prep
+    if new_sequence:
+      self._history.reset()
     t0 = time.perf_counter()
-    raw_N = _labels(inside, dists, offsets, float(threshold_m))
+    inside, dists = self._history.distances(points_Nx4, pose_4x4)
+    raw_N = _labels(inside, dists, self.offsets, self.threshold_m)
     probs_Nx3 = np.zeros((raw_N.size, 3), np.float32)
     seen = raw_N > 0
     probs_Nx3[np.nonzero(seen)[0], raw_N[seen]] = 1.0
-    ms += (time.perf_counter() - t0) * 1e3
-    yield FrameResult(seq=seq, idx=idx, raw_N=raw_N, probs_Nx3=probs_Nx3, movable_N=None,
-                      truth_N=truth, xyz_Nx3=scan[:, :3], pose_4x4=pose, net_ms=ms)
+    return Prediction(raw_N, probs_Nx3, None, 0, (time.perf_counter() - t0) * 1e3)
 
 
-def select_params(config, val_dataset, candidates: Sequence[float] = THRESHOLDS,
-                  offset_candidates: Sequence[Sequence[int]] = OFFSET_CANDIDATES, max_frames: int = -1
+def select_params(config, val_frames: Iterable[Frame], candidates: Sequence[float] = THRESHOLDS,
+                  offset_candidates: Sequence[Sequence[int]] = OFFSET_CANDIDATES
                   ) -> tuple[tuple[int, ...], float, dict]:
-  """Best (offsets, threshold) by raw moving IoU on `val_dataset` (no voting).
+  """Best (offsets, threshold) by raw moving IoU on the validation frames (no voting).
 
   One pass: each frame's nearest distances are computed once per offset and thresholded for every
   candidate. Returns (offsets, threshold, {(offsets, threshold): iou}); ties go to the earlier
@@ -157,8 +164,8 @@ def select_params(config, val_dataset, candidates: Sequence[float] = THRESHOLDS,
     raise ValueError("select_params: need at least one offset set and one threshold")
   union = sorted({o for s in sets for o in s})
   conf = {(s, t): np.zeros((3, 3), np.int64) for s in sets for t in thrs}
-  for _, _, _, _, truth, inside, dists, _ in _frame_distances(config, val_dataset, union, max(thrs),
-                                                              max_frames):
+  for frame, inside, dists in _frame_distances(config, val_frames, union, max(thrs)):
+    truth = frame.truth_N
     if truth is None:
       continue
     for s in sets:
@@ -175,12 +182,12 @@ def select_params(config, val_dataset, candidates: Sequence[float] = THRESHOLDS,
   return best[0], best[1], scores
 
 
-def select_threshold(config, val_dataset, candidates: Sequence[float] = THRESHOLDS,
-                     past_frames: int | None = None, offsets: Sequence[int] | None = None,
-                     max_frames: int = -1) -> tuple[float, dict[float, float]]:
-  """Threshold with the best raw moving IoU on `val_dataset`; returns (best, {threshold: iou})."""
+def select_threshold(config, val_frames: Iterable[Frame], candidates: Sequence[float] = THRESHOLDS,
+                     past_frames: int | None = None, offsets: Sequence[int] | None = None
+                     ) -> tuple[float, dict[float, float]]:
+  """Threshold with the best raw moving IoU on the validation frames; returns (best, {threshold: iou})."""
   offsets = _check_offsets(offsets) if offsets is not None else default_offsets(config, past_frames)
-  _, best, scores = select_params(config, val_dataset, candidates, [offsets], max_frames)
+  _, best, scores = select_params(config, val_frames, candidates, [offsets])
   return best, {t: v for (_, t), v in scores.items()}
 
 
@@ -222,34 +229,35 @@ def main(argv: list[str] | None = None) -> int:
   ap.add_argument("--no-progress", action="store_true")
   args = ap.parse_args(argv)
 
-  from streammos_jax import cli
   from streammos_jax.config import load_config
-  from streammos_jax.data.dataset import SemanticKittiSequences
+  from streammos_jax.data.frames import kitti_frames
+  from streammos_jax.errors import USER_ERRORS
   from streammos_jax.evaluation.run import evaluate, format_table, json_line
+  from streammos_jax.segment import Segmenter
+  from streammos_jax.synthetic.simulate import ensure_generated
   try:
     config = load_config(args.config)
     if args.data_root:
       config.data.root = args.data_root
     config.model.head2 = False   # no movable head: raw and V only
-    cli.ensure_data(config)
+    ensure_generated(config)
     root = config.data.root
     offsets, threshold, scores = args.offsets, args.threshold, None
     if offsets is None or threshold is None:
-      val = SemanticKittiSequences(root, list(config.data.val_sequences), config)
+      val_seqs = list(config.data.val_sequences)
       offset_sets = OFFSET_CANDIDATES if offsets is None else [offsets]
       thresholds = THRESHOLDS if threshold is None else [threshold]
-      offsets, threshold, scores = select_params(config, val, thresholds, offset_sets, args.max_frames)
-      print(f"validation ({','.join(val.sequences)}) raw moving IoU (%) by offsets x threshold (m):")
+      offsets, threshold, scores = select_params(config, kitti_frames(root, val_seqs, args.max_frames),
+                                                 thresholds, offset_sets)
+      print(f"validation ({','.join(val_seqs)}) raw moving IoU (%) by offsets x threshold (m):")
       print(f"{'offsets':<12}" + "".join(f"{t:>7.2f}" for t in thresholds))
       for s in offset_sets:
         s = tuple(sorted(set(s)))
         print(f"{','.join(map(str, s)):<12}" + "".join(f"{100 * scores[(s, t)]:>7.2f}" for t in thresholds))
     seqs = list(config.data[f"{args.split}_sequences"])
-    dataset = SemanticKittiSequences(root, seqs, config)
-    result = evaluate(config, None, dataset, max_frames=args.max_frames, progress=not args.no_progress,
-                      results=baseline_predictions(config, dataset, threshold, offsets=offsets,
-                                                   max_frames=args.max_frames))
-  except cli.user_errors() + (ValueError,) as e:
+    seg = Segmenter(config, predictor=BaselinePredictor(config, threshold, offsets))
+    result = evaluate(seg, kitti_frames(root, seqs, args.max_frames), progress=not args.no_progress)
+  except USER_ERRORS + (ValueError,) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1
   result.update({"method": "distance_baseline", "threshold_m": threshold, "offsets": list(offsets),

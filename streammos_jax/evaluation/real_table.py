@@ -55,69 +55,70 @@ def semantic_name(sem_id: int) -> str:
   return SEMANTIC_NAMES.get(int(sem_id), f"id-{int(sem_id)}")
 
 
-def real_table(config, variables, sources: list[tuple[str, list[str]]], *, predictions=None,
+class _ClassErrors:
+  """Sink: false positives and negatives by true SemanticKITTI class, per variant."""
+
+  def __init__(self, variants):
+    self.errors = {v: metric.SemanticErrorAccumulator() for v in variants}
+    self.frames = self.labelled = 0
+
+  def add(self, frame, labels, seg=None) -> None:
+    self.frames += 1
+    if frame.labels_N is None:
+      return
+    self.labelled += 1
+    truth, sem = frame.truth_N, frame.semantic_N
+    for v, acc in self.errors.items():
+      acc.add(labels[v], truth, sem)
+
+
+def real_table(config, variables, sources: list[tuple[str, list[str]]], *, predictor=None,
                tta: bool | None = None, render_dir: str | None = None, max_frames: int = -1,
                progress: bool = True) -> dict:
   """Evaluates every (root, sequences) source in turn; returns the numbers of the real-data table.
 
-  `predictions(dataset)` replaces the network by an iterator of FrameResult (the baseline);
+  `predictor()` makes a predictor that replaces the network (the baseline), one per source;
   otherwise one jitted step (one compilation per point bucket) serves every source.
   """
-  from streammos_jax.data.dataset import SemanticKittiSequences
-  from streammos_jax.data.label_maps import semantic
-  from streammos_jax.evaluation.inference import make_eval_step, num_compilations
-  from streammos_jax.evaluation.run import evaluate
+  from streammos_jax.data.frames import kitti_frames
+  from streammos_jax.evaluation.run import Scorer, evaluate
+  from streammos_jax.segment import Segmenter
+  from streammos_jax.segment.network import make_eval_step, num_compilations
   head2 = bool(config.model.head2)
   variants = [v for v in VARIANTS if v != "VI" or head2]
-  iou = {v: metric.IoUAccumulator() for v in variants}
-  errors = {v: metric.SemanticErrorAccumulator() for v in variants}
-  step_fn = make_eval_step(config) if predictions is None else None
-  counts = {"frames": 0, "labelled": 0}
+  scorer, errors = Scorer(variants), _ClassErrors(variants)
+  step_fn = make_eval_step(config) if predictor is None else None
   per_source, seen_seqs = [], set()
   for root, seqs in sources:
     dup = seen_seqs.intersection(seqs)
     if dup:
       raise ValueError(f"{root}: sequence {sorted(dup)[0]} already read from another folder")
     seen_seqs.update(seqs)
-    cfg = config.copy_and_resolve_references()
-    with cfg.unlocked():
-      cfg.data.root = root
-    dataset = SemanticKittiSequences(root, list(seqs), cfg)
-
-    def on_frame(res, labels, dataset=dataset):
-      counts["frames"] += 1
-      if res.truth_N is None:
-        return
-      counts["labelled"] += 1
-      sem = res.sem_N
-      if sem is None:   # e.g. the baseline's FrameResults
-        sem = semantic(dataset.raw_labels(res.seq, res.idx))
-      for v in variants:
-        iou[v].add(res.seq, labels[v], res.truth_N)
-        errors[v].add(labels[v], res.truth_N, sem)
-
-    results = None if predictions is None else predictions(dataset)
-    out = evaluate(cfg, variables, dataset, tta=tta, render_dir=render_dir, max_frames=max_frames,
-                   progress=progress, results=results, step_fn=step_fn, on_frame=on_frame)
+    seg = (Segmenter(config, variables, tta=tta, step_fn=step_fn) if predictor is None
+           else Segmenter(config, predictor=predictor()))
+    out = evaluate(seg, kitti_frames(root, list(seqs), max_frames), render_dir=render_dir, progress=progress,
+                   sinks=[scorer, errors])
     per_source.append({"root": os.path.normpath(root), "sequences": list(seqs), "frames": out["frames"],
                        "timing_ms": out["timing_ms"], "pad_sizes": out.get("pad_sizes", [])})
-  result = {"variants": variants, "sources": per_source, "frames": counts["frames"],
-            "labelled_frames": counts["labelled"],
+  result = {"variants": variants, "sources": per_source, "frames": errors.frames,
+            "labelled_frames": errors.labelled,
             "sequences": sorted({s for _, seqs in sources for s in seqs})}
   if step_fn is not None:
     result["compilations"] = num_compilations(step_fn)
-  if counts["labelled"]:
+  if errors.labelled:
+    iou = scorer.acc
     result["moving_iou"] = {v: {**{str(s): x for s, x in iou[v].per_sequence().items()},
                                 "overall": iou[v].overall()} for v in variants}
     result["confusion"] = {v: iou[v].confusion().tolist() for v in variants}
     pr = {v: metric.precision_recall(iou[v].confusion()) for v in variants}
     result["precision"] = {v: p for v, (p, _) in pr.items()}
     result["recall"] = {v: r for v, (_, r) in pr.items()}
-    result["errors_by_class"] = {v: [{"name": semantic_name(r["id"]), **r} for r in errors[v].table()]
+    err = errors.errors
+    result["errors_by_class"] = {v: [{"name": semantic_name(r["id"]), **r} for r in err[v].table()]
                                  for v in variants}
-    result["fp"] = {v: errors[v].fp for v in variants}
-    result["fn"] = {v: errors[v].fn for v in variants}
-    result["ignored_moving"] = {v: errors[v].ignored_moving for v in variants}
+    result["fp"] = {v: err[v].fp for v in variants}
+    result["fn"] = {v: err[v].fn for v in variants}
+    result["ignored_moving"] = {v: err[v].ignored_moving for v in variants}
   return result
 
 
@@ -244,32 +245,33 @@ def _parse_args(argv):
 
 def main(argv: list[str] | None = None) -> int:
   args = _parse_args(argv)
-  from streammos_jax import cli
-  cli.enable_compilation_cache()
+  from streammos_jax.config import apply_overrides
+  from streammos_jax.errors import USER_ERRORS
+  from streammos_jax.xla_options import enable_compilation_cache
+  enable_compilation_cache()
   try:
-    variables, predictions, stage, step_dir = None, None, None, None
+    variables, predictor, stage, step_dir = None, None, None, None
     if args.checkpoint is not None and not (args.baseline and args.config):
-      from streammos_jax.evaluation.checkpoint_loading import load_model
+      from streammos_jax.checkpoint.loading import load_model
       config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage)
     else:
       from streammos_jax.config import load_config
       config = load_config(args.config or os.path.join(REPO_ROOT, "configs", "small.py"))
-    cli.apply_overrides(config, args.set)
+    apply_overrides(config, args.set)
     if args.baseline:
-      from streammos_jax.evaluation.baseline import baseline_predictions
+      from streammos_jax.evaluation.baseline import BaselinePredictor
       config.model.head2 = False   # no movable head: raw and V only
       variables = None
-      predictions = lambda ds: baseline_predictions(config, ds, args.threshold, offsets=args.offsets,
-                                                    max_frames=args.max_frames)
+      predictor = lambda: BaselinePredictor(config, args.threshold, offsets=args.offsets)
     sources = [(args.mini_root, list(MINI_SEQUENCES))]
     if args.sources == "sample,mini" or (args.sources == "auto" and not trained_on_sample(config, args.sample_root)):
       sources.insert(0, (args.sample_root, list(SAMPLE_SEQUENCES)))
     elif args.sources == "auto":
       print(f"{config.data.root}: the model trained on the sample's scans, so the sample is left out: "
             "mini 04, 05, 07 only", file=sys.stderr)
-    result = real_table(config, variables, sources, predictions=predictions, tta=args.tta,
+    result = real_table(config, variables, sources, predictor=predictor, tta=args.tta,
                         render_dir=args.render, max_frames=args.max_frames, progress=not args.no_progress)
-  except cli.user_errors() + (ValueError,) as e:
+  except USER_ERRORS + (ValueError,) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1
   if args.baseline:
@@ -279,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
   else:
     what = f"checkpoint {step_dir} (stage {stage})"
     result.update({"method": "network", "checkpoint": step_dir, "stage": stage})
-  result["config"] = config.get("name", None)
+  result["config"] = config.name
   print(format_markdown(result, f"Real SemanticKITTI scans, {what}, config {result['config']}:\n"))
   if args.json:
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)

@@ -48,13 +48,14 @@ def parse_args(argv):
 def main(argv=None) -> int:
   args = parse_args(argv)
   overrides = [s for group in args.set for s in group]
-  from streammos_jax import cli
-  cli.enable_compilation_cache()
+  from streammos_jax import config as config_lib, errors
+  from streammos_jax.xla_options import enable_compilation_cache
+  enable_compilation_cache()
   progress = not args.no_progress
   try:
     if args.table == "memory_probe":
       if not args.checkpoint:
-        raise cli.ConfigError("--table memory_probe needs --checkpoint (a trained model folder)")
+        raise errors.ConfigError("--table memory_probe needs --checkpoint (a trained model folder)")
       from streammos_jax.experiments import memory_probe
       out = args.out or os.path.join(args.workdir, "memory_probe",
                                      os.path.basename(os.path.normpath(args.checkpoint)))
@@ -69,13 +70,13 @@ def main(argv=None) -> int:
     names = [n.strip() for n in args.variants.split(",") if n.strip()] if args.variants else None
     tables = list(V.TABLES) if args.table == "all" else [args.table]
     if names and len(tables) > 1:
-      raise cli.ConfigError("--variants needs a single --table")
+      raise errors.ConfigError("--variants needs a single --table")
     for table in tables:
       summary = runner.run_table(base, args.workdir, table, overrides, names, args.split, args.max_frames,
                                  progress, config_path=args.config)
       print(runner.format_markdown(summary))
       print(f"wrote {os.path.join(args.workdir, runner.table_dir(table, args.split))}/results.json, results.md")
-  except cli.user_errors() + (ValueError,) as e:
+  except errors.USER_ERRORS + (ValueError,) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1
   return 0

@@ -1,4 +1,4 @@
-"""How far back does the feature memory matter? Two probes on a trained (or any) network (issue 6).
+"""How far back does the feature memory matter? Two probes on a trained (or any) network.
 
 (b) `gradient_probe`: ||d loss_t / d mem_{t-k}|| for k = 1..K, where mem_{t-k} is the memory the
     network holds after frame t-k (the input of frame t-k+1) and loss_t is frame t's point loss
@@ -8,7 +8,7 @@
     perturbation eps_j is added to the memory entering each window, so one backward pass gives
     d loss_t / d mem for every k at once (d loss / d eps_j = d loss / d mem_j). One compile for all k.
 (c) `reset_probe`: moving IoU (raw, V) when the memory is reset every k frames
-    (config.eval.reset_memory_every = k; -1: never).
+    (config.eval.feature_memory_reset_every = k; -1: never).
 (a) is the run-length table of the runner (training with T windows per sample).
 """
 from __future__ import annotations
@@ -22,7 +22,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from streammos_jax.checkpoint.loading import load_model
+from streammos_jax.config import apply_overrides
+from streammos_jax.data.dataset import SemanticKittiSequences
+from streammos_jax.data.frames import kitti_frames
+from streammos_jax.evaluation.run import evaluate
 from streammos_jax.model import streammos as model
+from streammos_jax.segment import Segmenter
+from streammos_jax.segment.network import make_eval_step
+from streammos_jax.synthetic.simulate import ensure_generated
 from streammos_jax.training import losses
 
 
@@ -84,13 +92,12 @@ def gradient_probe(config, variables, dataset, seq: str, ks: Sequence[int] = ran
   indices), 'loss_mean', 'seq', 'per_target': {k: [norm per target]}}.
   unroll: the scan's (default config.model.scan_unroll, else 1 = rolled, one compiled window).
   """
-  from streammos_jax.evaluation.inference import make_eval_step
   ks = sorted({int(k) for k in ks})
   if not ks or ks[0] < 1:
     raise ValueError(f"gradient_probe: ks must be positive, got {ks}")
   k_max = ks[-1]
   if unroll is None:
-    unroll = config.model.get("scan_unroll", None) or 1
+    unroll = config.model.scan_unroll or 1
   variables = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
   order = dataset.sequence_frames(seq)
   position = {idx: p for p, idx in enumerate(order)}
@@ -128,12 +135,12 @@ def gradient_probe(config, variables, dataset, seq: str, ks: Sequence[int] = ran
 def reset_probe(config, variables, dataset, ks: Sequence[int] = (1, 2, 4, 8, 16, -1), max_frames: int = -1,
                 progress: bool = False) -> dict:
   """{k: {'raw', 'V'[, 'VI']}} moving IoU with the memory reset every k frames (-1: never)."""
-  from streammos_jax.evaluation.run import evaluate
   out = {}
   for k in ks:
     cfg = config.copy_and_resolve_references()
-    cfg.eval.reset_memory_every = int(k)
-    res = evaluate(cfg, variables, dataset, max_frames=max_frames, progress=progress)
+    cfg.eval.feature_memory_reset_every = int(k)
+    res = evaluate(Segmenter(cfg, variables), kitti_frames(dataset.root, dataset.sequences, max_frames),
+                   progress=progress)
     out[int(k)] = {v: float(x) for v, x in res.get("moving_iou", {}).items()}
   return out
 
@@ -198,12 +205,9 @@ def run(checkpoint: str, out_dir: str, overrides: Sequence[str] = (), split: str
         ks: Sequence[int] = range(1, 17), reset_ks: Sequence[int] = (1, 2, 4, 8, 16, -1), num_targets: int = 8,
         stage: int | None = None, max_frames: int = -1, progress: bool = True) -> dict:
   """Both probes on a trained model folder; writes memory_probe.json / .md and the PNGs to out_dir."""
-  from streammos_jax import cli
-  from streammos_jax.data.dataset import SemanticKittiSequences
-  from streammos_jax.evaluation.checkpoint_loading import load_model
   config, variables, stage, step_dir = load_model(resolve_checkpoint(checkpoint), stage=stage)
-  cli.apply_overrides(config, list(overrides))
-  cli.ensure_data(config)
+  apply_overrides(config, list(overrides))
+  ensure_generated(config)
   seqs = list(config.data[f"{split}_sequences"])
   seq = seq or seqs[0]
   grad = None

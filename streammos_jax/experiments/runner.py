@@ -1,4 +1,4 @@
-"""Trains and evaluates the variants of a table; writes results.json and results.md (issue 6).
+"""Trains and evaluates the variants of a table; writes results.json and results.md.
 
 Layout under `workdir`:
   models.json                      training fingerprint -> model folder (shared trainings)
@@ -22,15 +22,22 @@ import time
 from typing import Iterator, Sequence
 
 
-from streammos_jax import cli
+from streammos_jax.checkpoint.loading import load_model
+from streammos_jax.config import apply_overrides, stage_config
+from streammos_jax.data.frames import kitti_frames
+from streammos_jax.evaluation import baseline
+from streammos_jax.evaluation.run import evaluate
 from streammos_jax.experiments import variants as V
+from streammos_jax.segment import Segmenter
+from streammos_jax.synthetic.simulate import ensure_generated
+from streammos_jax.training.train_loop import train
 
 
 def variant_config(base, variant: V.Variant, overrides: Sequence[str] = ()):
   """The base config with the user's `--set` overrides, then the variant's (the variant wins)."""
   config = base.copy_and_resolve_references()
-  cli.apply_overrides(config, list(overrides))
-  cli.apply_overrides(config, list(variant.overrides))
+  apply_overrides(config, list(overrides))
+  apply_overrides(config, list(variant.overrides))
   return config
 
 
@@ -62,7 +69,6 @@ def ensure_model(config, workdir: str, table: str, variant: V.Variant, progress:
 
   Returns {'model_dir', 'fingerprint', 'stages': {N: train summary}, 'shared': bool}.
   """
-  from streammos_jax.training.train_loop import train
   index_path = os.path.join(workdir, "models.json")
   index = _read_json(index_path, {})
   fp = train_fingerprint(config)
@@ -92,80 +98,41 @@ def ensure_model(config, workdir: str, table: str, variant: V.Variant, progress:
           "shared": os.path.normpath(model_dir) != os.path.normpath(own_dir)}
 
 
-def instance_only_tap(config, results: Iterator, acc) -> Iterator:
-  """Passes FrameResults through while scoring 'I': instance voting on the raw labels, no VBV.
-
-  Own long-term memory, filled as evaluate() fills its own (raw labels, or the refined 'I'
-  labels when eval.memory_stores is 'refined'), reset at every sequence start.
-  """
-  from streammos_jax.evaluation import voting
-  e = config.eval
-  memory = voting.LongTermMemory(e.memory_frames)
-  prev_seq = None
-  for res in results:
-    if res.seq != prev_seq:
-      memory.reset()
-      prev_seq = res.seq
-    mem_xyz, mem_labels = memory.get(res.pose_4x4)
-    lab_N = voting.instance_vote(res.xyz_Nx3, res.raw_N, res.movable_N, mem_xyz, mem_labels,
-                                 eps=e.dbscan_eps, min_samples=e.dbscan_min_samples,
-                                 min_cluster_points=e.min_cluster_points, bottom_raise=e.box_bottom_raise)
-    stored = res.raw_N if e.memory_stores == "raw" else lab_N
-    seen = res.raw_N > 0
-    memory.push(res.xyz_Nx3[seen], stored[seen], res.pose_4x4)
-    if res.truth_N is not None:
-      acc.add(res.seq, lab_N, res.truth_N)
-    yield res
-
-
-def split_dataset(config, split: str):
-  from streammos_jax.data.dataset import SemanticKittiSequences
+def split_frames(config, split: str):
+  """(frames of the split's sequences under data.root, the sequence names)."""
   seqs = list(config.data[f"{split}_sequences"])
-  return SemanticKittiSequences(config.data.root, seqs, config), seqs
+  return kitti_frames(config.data.root, seqs), seqs
 
 
 def evaluate_network(config, model_dir: str, stage: int, split: str = "val", max_frames: int = -1,
                      with_instance_only: bool = False, progress: bool = True) -> dict:
   """Evaluates the model folder's best (else latest) checkpoint of `stage` with `config`'s eval
-  settings (the checkpoint's own config is only used for the shape check)."""
-  from streammos_jax.evaluation.checkpoint_loading import load_model
-  from streammos_jax.evaluation.inference import stream_predictions
-  from streammos_jax.evaluation.metric import IoUAccumulator
-  from streammos_jax.evaluation.run import evaluate
-  from streammos_jax.training.train_step import stage_config
+  settings (the checkpoint's own config is only used for the shape check); with
+  `with_instance_only` also the 'I' row (instance voting on the raw labels, its own memory)."""
   _, variables, stage, step_dir = load_model(model_dir, stage=stage)
   config = stage_config(config, stage)
-  dataset, seqs = split_dataset(config, split)
-  results, acc = None, None
-  if with_instance_only:
-    acc = IoUAccumulator()
-    results = instance_only_tap(config, stream_predictions(
-        config, variables, dataset, max_frames=max_frames, reset_every=config.eval.reset_memory_every), acc)
+  seqs = list(config.data[f"{split}_sequences"])
+  variants = ("raw", "V", "VI", "I") if with_instance_only else None
+  seg = Segmenter(config, variables, variants=variants)
   t0 = time.time()
-  out = evaluate(config, variables, dataset, max_frames=max_frames, progress=progress, results=results)
+  out = evaluate(seg, kitti_frames(config.data.root, seqs, max_frames), progress=progress)
   out["eval_wall_s"] = time.time() - t0
-  if acc is not None and out.get("labelled"):
-    out["moving_iou"]["I"] = acc.overall()
-    out["per_sequence"]["I"] = acc.per_sequence()
   out.update({"checkpoint": step_dir, "stage": stage, "sequences": seqs})
   return out
 
 
 def evaluate_baseline(config, split: str = "val", max_frames: int = -1, progress: bool = True) -> dict:
   """The non-learned distance baseline: offsets and threshold chosen on val, scored on `split`."""
-  from streammos_jax.evaluation import baseline
-  from streammos_jax.evaluation.run import evaluate
   config = config.copy_and_resolve_references()
   config.model.head2 = False
   t0 = time.time()
-  val_ds, _ = split_dataset(config, "val")
-  offsets, threshold, scores = baseline.select_params(config, val_ds, max_frames=max_frames)
+  val_seqs = list(config.data.val_sequences)
+  offsets, threshold, scores = baseline.select_params(config, kitti_frames(config.data.root, val_seqs, max_frames))
   select_s = time.time() - t0
-  dataset, seqs = split_dataset(config, split)
+  seqs = list(config.data[f"{split}_sequences"])
   t0 = time.time()
-  out = evaluate(config, None, dataset, max_frames=max_frames, progress=progress,
-                 results=baseline.baseline_predictions(config, dataset, threshold, offsets=offsets,
-                                                       max_frames=max_frames))
+  seg = Segmenter(config, predictor=baseline.BaselinePredictor(config, threshold, offsets))
+  out = evaluate(seg, kitti_frames(config.data.root, seqs, max_frames), progress=progress)
   out.update({"eval_wall_s": time.time() - t0, "select_wall_s": select_s, "offsets": list(offsets),
               "threshold_m": threshold, "val_moving_iou": scores[(offsets, threshold)], "sequences": seqs})
   return out
@@ -194,7 +161,7 @@ def run_variant(base, workdir: str, table: str, variant: V.Variant, overrides: S
     row["skipped"] = True
     return row
   config = variant_config(base, variant, overrides)
-  cli.ensure_data(config)
+  ensure_generated(config)
   row = {"table": table, "variant": variant.name, "kind": variant.kind, "overrides": list(variant.overrides),
          "user_overrides": list(overrides), "report": variant.report, "paper_iou": variant.paper_iou,
          "paper_note": variant.paper_note, "split": split, "max_frames": max_frames,

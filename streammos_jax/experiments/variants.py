@@ -1,6 +1,6 @@
-"""The paper's ablation tables as data: each variant is config overrides, not code (issue 6).
+"""The paper's ablation tables as data: each variant is config overrides, not code.
 
-A variant names the overrides it applies to the base config (`cli.apply_overrides` strings), whether
+A variant names the overrides it applies to the base config (`config.apply_overrides` strings), whether
 it needs stage 2 (head 2 + instance voting), which evaluation output it reports, and the paper's
 SemanticKITTI val moving IoU (SPEC 8; None where the paper gives only an ordering, see `paper_note`).
 
@@ -77,7 +77,7 @@ FUSION = (
 )
 
 VOTING = tuple(
-    Variant(f"m{m}", (f"eval.memory_frames={m}",), default=(m == 8),
+    Variant(f"m{m}", (f"eval.vote_frames={m}",), default=(m == 8),
             paper_note={0: "no long-term memory", 8: "paper's M (gains up to 8, little after)"}.get(m, ""))
     for m in (0, 2, 4, 8, 12))
 

@@ -1,4 +1,4 @@
-"""NHWC convolutions with fast gradients on CPU (issue 13); XLA's own everywhere else.
+"""NHWC convolutions with fast gradients on CPU; XLA's own everywhere else.
 
 XLA:CPU computes a convolution's weight gradient at 10-107 % (median 32 %) of the forward's
 GFLOP/s on this project's shapes, so it dominates a CPU training step (docs/SPEED.md section 5).

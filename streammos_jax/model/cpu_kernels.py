@@ -1,4 +1,4 @@
-"""CPU kernels (cpu_kernels.cc): built on first use, registered with XLA, called (issue 13).
+"""CPU kernels (cpu_kernels.cc): built on first use, registered with XLA, called by model/conv_grad.py.
 
 One kernel so far: the weight gradient of NHWC convolutions (`conv_weight_grad`), which
 model/conv_grad.py uses on the CPU backend. The shared library is compiled once per machine

@@ -153,6 +153,14 @@ def _split_window(window) -> Tuple[Array, Array, Optional[Array]]:
           None if coords is None else jnp.asarray(coords, jnp.float32))
 
 
+def example_window(config, batch_size: int = 1) -> dict:
+  """A zero window of the training shape, for initialisation and shape checks."""
+  f = config.data.num_past_frames + 1
+  p = config.data.points_per_frame
+  return {"feats_BxFxPx7": jnp.zeros((batch_size, f, p, 7), jnp.float32),
+          "valid_BxFxP": jnp.ones((batch_size, f, p), bool)}
+
+
 def init_variables(config, rng: Array, window) -> Dict[str, Any]:
   """Initialises {'params', 'batch_stats'} for windows shaped like `window`.
 
@@ -250,7 +258,7 @@ def stream_scan(config, params, batch_stats, memory: Array, windows, train: bool
     return (mem, bs), out
 
   if unroll is None:
-    unroll = config.model.get("scan_unroll", None)
+    unroll = config.model.scan_unroll
   if unroll is None:
     unroll = True if train else 1
   if t_idx.shape[0] == 1:

@@ -47,7 +47,7 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--tta", action="store_true", default=None,
                  help="4-flip test-time augmentation (default: the config's eval.tta)")
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                 help="override a config value, e.g. --set eval.memory_frames=4 (repeatable)")
+                 help="override a config value, e.g. --set eval.vote_frames=4 (repeatable)")
   p.add_argument("--no-progress", action="store_true", help="no progress bars")
   return p.parse_args(argv)
 
@@ -55,23 +55,24 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
   """Console entry point (`streammos-pipeline`); returns the exit status."""
   args = parse_args(argv)
-  from streammos_jax import cli
-  cli.enable_compilation_cache()
+  from streammos_jax import config as config_lib, errors
+  from streammos_jax.xla_options import enable_compilation_cache
+  enable_compilation_cache()
   try:
-    from streammos_jax.evaluation.checkpoint_loading import load_model
+    from streammos_jax.checkpoint.loading import load_model
     from streammos_jax.pipeline.runner import run_pipeline
     from streammos_jax.pipeline.source import open_folder
     folder = open_folder(args.scans)   # bad input stops here, before the checkpoint is loaded
     config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage)
-    cli.apply_overrides(config, args.set)
+    config_lib.apply_overrides(config, args.set)
     summary = run_pipeline(folder, config, variables, args.out,
-                           config_name=str(config.get("name", "config")),
+                           config_name=str(config.name),
                            poses_mode=args.poses, write_static=args.write_static, rerun_path=args.rerun,
                            variant=args.variant, tta=args.tta, progress=not args.no_progress,
                            odometry_max_range=args.odometry_max_range,
                            odometry_thin_ground=args.odometry_thin_ground,
                            warn=lambda msg: print(msg, file=sys.stderr, flush=True))
-  except cli.user_errors() as e:
+  except errors.USER_ERRORS as e:
     print(f"error: {e}", file=sys.stderr)
     return 1
   summary.update({"checkpoint": step_dir, "stage": stage})

@@ -1,8 +1,7 @@
 """The pipeline's body: a folder of scans in, labels (and static scans, a recording) out.
 
 Poses from poses.txt when present, else KISS-ICP (written to OUT/poses.txt + OUT/calib.txt);
-then the evaluation's own streaming (`inference.stream_predictions`) and voting (`run.refine`)
-over the dataset's windows (`source.ScanFolderSequences`). Writes, per scan in time order:
+then the Segmenter over the folder's frames (`source.folder_frames`). Writes, per scan in time order:
 OUT/predictions/<stem>.label (SemanticKITTI ids 0 / 9 / 251) and, with `write_static`,
 OUT/static/<stem><ext>: the scan without its moving points (non-finite points dropped).
 """
@@ -16,9 +15,10 @@ from typing import Callable
 import numpy as np
 
 from streammos_jax.data import kitti_io
-from streammos_jax.evaluation import voting
-from streammos_jax.evaluation.metric import IoUAccumulator
+from streammos_jax.data.frames import Frame
+from streammos_jax.evaluation.run import Scorer, final_variant
 from streammos_jax.pipeline import formats, odometry, sensor_fit, source
+from streammos_jax.segment import Segmenter
 
 POINTS_MULTIPLE = 1024   # eval_points is the largest scan rounded up to this
 
@@ -73,17 +73,14 @@ def run_pipeline(scans: str | source.ScanFolder, config, variables, out_dir: str
   `tta` None follows the config's `eval.tta` (as evaluate.py does).
   """
   from tqdm import tqdm
-  from streammos_jax.evaluation.inference import stream_predictions
-  from streammos_jax.evaluation.run import refine
   folder = scans if isinstance(scans, source.ScanFolder) else source.open_folder(scans)
-  head2 = bool(config.model.head2)
-  variants = ["raw", "V"] + (["VI"] if head2 else [])
-  variant = variant or variants[-1]
-  if variant not in variants:
-    raise kitti_io.DataError(f"{folder.path}: variant '{variant}' needs a stage-2 checkpoint "
-                             f"(this one gives {', '.join(variants)})")
   os.makedirs(out_dir, exist_ok=True)
   eval_points = fit_eval_points(config, folder)
+  seg = Segmenter(config, variables, tta=tta)
+  variant = variant or final_variant(seg.variants)
+  if variant not in seg.variants:
+    raise kitti_io.DataError(f"{folder.path}: variant '{variant}' needs a stage-2 checkpoint "
+                             f"(this one gives {', '.join(seg.variants)})")
   warnings = []
 
   def note(msg: str) -> None:
@@ -100,40 +97,29 @@ def run_pipeline(scans: str | source.ScanFolder, config, variables, out_dir: str
     note(fit)
   poses, pose_info = resolve_poses(folder, out_dir, poses_mode, progress, odometry_max_range,
                                    odometry_thin_ground)
-  dataset = source.ScanFolderSequences(folder, poses, config)
   recorder = None
   if rerun_path:
     from streammos_jax.pipeline.recording import Recorder
     os.makedirs(os.path.dirname(os.path.abspath(rerun_path)), exist_ok=True)
     recorder = Recorder(rerun_path)
-  acc = {v: IoUAccumulator() for v in variants}
-  memory = voting.LongTermMemory(config.eval.memory_frames)
+  scorer = Scorer(seg.variants)
   first_inv = np.linalg.inv(poses[0])
-  net_ms, vote_ms, frame_ms = [], [], []
+  frame_ms = []
   bar = tqdm(total=len(folder.files), desc="segment", unit="frame", disable=not progress,
              dynamic_ncols=True)
   t_start = t_prev = time.perf_counter()
-  if tta is None:
-    tta = bool(config.eval.get("tta", False))
-  results = stream_predictions(config, variables, dataset, tta=tta,
-                               reset_every=int(config.eval.get("reset_memory_every", -1)))
   try:
-    for res in results:
-      t0 = time.perf_counter()
-      labels = refine(config, res, memory, head2)
-      vote_ms.append((time.perf_counter() - t0) * 1e3)
-      net_ms.append(res.net_ms)
+    for frame, labels in seg.stream(source.folder_frames(folder, poses)):
       final = labels[variant]
-      _write_frame(out_dir, dataset, res.idx, final, write_static)
-      if res.truth_N is not None:
-        for v in variants:
-          acc[v].add(source.SEQ, labels[v], res.truth_N)
+      _write_frame(out_dir, folder, frame, final, write_static)
+      scorer.add(frame, labels)
       now = time.perf_counter()
       frame_ms.append((now - t_prev) * 1e3)
       t_prev = now
       if recorder is not None:
-        recorder.log_frame(res.idx, res.xyz_Nx3, final, res.truth_N, first_inv @ res.pose_4x4,
-                           {"network": net_ms[-1], "voting": vote_ms[-1], "frame": frame_ms[-1]})
+        t = seg.last.timings
+        recorder.log_frame(frame.idx, frame.points_Nx4[:, :3], final, frame.truth_N, first_inv @ frame.pose_4x4,
+                           {"network": t["network_ms"], "voting": t["voting_ms"], "frame": frame_ms[-1]})
       bar.update(1)
       bar.set_postfix(fps=f"{len(frame_ms) / (now - t_start):.2f}")
   finally:
@@ -145,7 +131,8 @@ def run_pipeline(scans: str | source.ScanFolder, config, variables, out_dir: str
              "eval_points": eval_points, "poses": pose_info, "warnings": warnings,
              "predictions": os.path.join(out_dir, "predictions"),
              "frames_per_s": len(frame_ms) / total_s if total_s > 0 else float("nan"),
-             "timing_ms": {"network_median": _median(net_ms), "voting_median": _median(vote_ms),
+             "timing_ms": {"network_median": seg.timing_ms()["network_median"],
+                           "voting_median": seg.timing_ms()["voting_median"],
                            "frame_median": _median(frame_ms[1:])}}
   if write_static:
     summary["static"] = os.path.join(out_dir, "static")
@@ -153,22 +140,20 @@ def run_pipeline(scans: str | source.ScanFolder, config, variables, out_dir: str
     summary["rerun"] = rerun_path
   if folder.label_files:
     summary["labelled_frames"] = len(folder.label_files)
-    summary["moving_iou"] = {v: acc[v].overall() for v in variants}
+    summary["moving_iou"] = scorer.result().get("moving_iou", {v: float("nan") for v in seg.variants})
   with open(os.path.join(out_dir, "summary.json"), "w") as f:
     json.dump(summary, f, indent=1, default=float)
   return summary
 
 
-def _write_frame(out_dir: str, dataset: source.ScanFolderSequences, idx: int, labels_N: np.ndarray,
+def _write_frame(out_dir: str, folder: source.ScanFolder, frame: Frame, labels_N: np.ndarray,
                  write_static: bool) -> None:
   """OUT/predictions/<stem>.label and, when asked, OUT/static/<stem><ext> (finite, not moving)."""
-  folder = dataset.folder
-  stem = folder.stems[idx]
-  kitti_io.write_predictions(os.path.join(out_dir, "predictions", stem + ".label"), labels_N)
+  kitti_io.write_predictions(os.path.join(out_dir, "predictions", frame.name + ".label"), labels_N)
   if write_static:
-    scan = dataset.scan(source.SEQ, idx)
+    scan = frame.points_Nx4
     keep = (labels_N != 2) & np.all(np.isfinite(scan), axis=1)
-    formats.write_points(os.path.join(out_dir, "static", stem + folder.ext), scan[keep])
+    formats.write_points(os.path.join(out_dir, "static", frame.name + folder.ext), scan[keep])
 
 
 def _median(xs: list[float]) -> float:

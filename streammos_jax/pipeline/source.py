@@ -3,8 +3,7 @@
 SCANS is either a SemanticKITTI sequence folder (velodyne/, and maybe poses.txt, calib.txt,
 labels/) or a plain folder of .bin / .pcd / .ply files (one format; a poses.txt beside them is
 used too). Files are ordered by natural sort of their names (scan_2 before scan_10).
-`ScanFolderSequences` is the dataset's window machinery over such a folder: it subclasses
-`SemanticKittiSequences` and replaces only where frames, poses and labels come from.
+`folder_frames` streams such a folder as Frames for the Segmenter.
 """
 from __future__ import annotations
 
@@ -12,12 +11,12 @@ import collections
 import dataclasses
 import os
 import re
-import threading
+from typing import Iterator
 
 import numpy as np
 
-from streammos_jax.data import dataset as dataset_lib
-from streammos_jax.data import kitti_io, label_maps
+from streammos_jax.data import kitti_io
+from streammos_jax.data.frames import Frame
 from streammos_jax.data.kitti_io import DataError
 from streammos_jax.pipeline import formats
 
@@ -99,56 +98,14 @@ def open_folder(path: str) -> ScanFolder:
                     calib if os.path.isfile(calib) else None, labels)
 
 
-class ScanFolderSequences(dataset_lib.SemanticKittiSequences):
-  """The dataset's windows (frames moved into the current frame with poses) over a ScanFolder.
-
-  One sequence, SEQ, whose frame numbers are positions 0..S-1 in time order.
-  """
-
-  def __init__(self, folder: ScanFolder, poses_Sx4x4: np.ndarray, config, cache_scans: int = 6):
-    self.folder = folder
-    self._poses = np.asarray(poses_Sx4x4, np.float64)
-    self._scan_cache: collections.OrderedDict = collections.OrderedDict()
-    self._scan_cache_size = cache_scans
-    self._scan_lock = threading.Lock()
-    super().__init__(folder.path, [SEQ], config)
-
-  def __getstate__(self):
-    state = super().__getstate__()
-    state["_scan_cache"] = collections.OrderedDict()
-    del state["_scan_lock"]
-    return state
-
-  def __setstate__(self, state):
-    super().__setstate__(state)
-    self._scan_lock = threading.Lock()
-
-  def _open_sequence(self, seq: str):
-    n = len(self.folder.files)
-    if self._poses.shape != (n, 4, 4):
-      raise DataError(f"{self.folder.path}: {self._poses.shape[0]} poses for {n} scans")
-    return dataset_lib._Sequence(seq, self.folder.path, list(range(n)), self._poses,
-                                 set(self.folder.label_files))
-
-  def scan(self, seq: str, idx: int) -> np.ndarray:
-    """Original scan float32 [N, 4] of frame position idx (a few recent scans are cached)."""
-    with self._scan_lock:
-      if idx in self._scan_cache:
-        self._scan_cache.move_to_end(idx)
-        return self._scan_cache[idx]
-    pts, _ = formats.read_points(self.folder.files[idx])
-    with self._scan_lock:
-      self._scan_cache[idx] = pts
-      while len(self._scan_cache) > self._scan_cache_size:
-        self._scan_cache.popitem(last=False)
-    return pts
-
-  def raw_labels(self, seq: str, idx: int, n_points: int | None = None) -> np.ndarray | None:
-    path = self.folder.label_files.get(idx)
-    if path is None:
-      return None
-    return kitti_io.read_labels(path, self.folder.num_points[idx] if n_points is None else n_points)
-
-  def labels(self, seq: str, idx: int) -> np.ndarray:
-    raw = self.raw_labels(seq, idx)
-    return np.zeros(self.folder.num_points[idx], np.int32) if raw is None else label_maps.mos_lut(raw)
+def folder_frames(folder: ScanFolder, poses_Sx4x4: np.ndarray) -> Iterator[Frame]:
+  """The folder's scans as one sequence (SEQ), frame numbers 0..S-1 in time order, with labels
+  where a .label file exists; a file found unreadable mid-run is a one-line DataError."""
+  poses = np.asarray(poses_Sx4x4, np.float64)
+  if poses.shape != (len(folder.files), 4, 4):
+    raise DataError(f"{folder.path}: {poses.shape[0]} poses for {len(folder.files)} scans")
+  for k, (path, stem) in enumerate(zip(folder.files, folder.stems)):
+    points, _ = formats.read_points(path)
+    label_path = folder.label_files.get(k)
+    labels = kitti_io.read_labels(label_path, folder.num_points[k]) if label_path else None
+    yield Frame(SEQ, k, points, poses[k].copy(), labels, stem)

@@ -10,6 +10,7 @@ added to the written poses only, like the error of SuMa poses.
 from __future__ import annotations
 
 import os
+from typing import Iterator
 
 import numpy as np
 
@@ -36,12 +37,12 @@ def jitter(rng: np.random.Generator, n: int) -> np.ndarray:
   return out
 
 
-def write_sequence(out: str, seq: str, frames: int, seed: int, pose_noise: float = 0.0,
-                   density: float = 1.0, columns: int | None = None, drift=None,
-                   calib=None) -> dict:
-  """Builds a world for (seed, seq), simulates `frames` sweeps and writes the sequence.
-  `columns` reduces the azimuth resolution (tests); `drift(rng, n, sigma)` and `calib()` come
-  from `simulate` (pose drift and the KITTI-like Tr)."""
+def sequence_frames(seq: str, frames: int, seed: int, pose_noise: float = 0.0,
+                    density: float = 1.0, columns: int | None = None, drift=None
+                    ) -> tuple[np.ndarray, Iterator[tuple[int, np.ndarray, np.ndarray]], object]:
+  """Simulates one sequence for both the writer and `source.simulated_frames`: returns (LiDAR
+  poses [frames, 4, 4] relative to frame 0 as written, jitter and drift included; a lazy iterator
+  of (t, points [N, 4] float32, labels [N] uint32); the world). Arguments as in write_sequence."""
   sp = SENSOR if columns is None else hdl64e.KittiSensor(columns=columns)
   seq_i = int(seq)
   rng = np.random.default_rng([seed, seq_i, 0, 64])
@@ -50,12 +51,30 @@ def write_sequence(out: str, seq: str, frames: int, seed: int, pose_noise: float
   base_drop = float(rng.uniform(0.003, 0.02))
   poses_w = w.ego_poses()
   rel = np.linalg.inv(poses_w[0]) @ poses_w
+  rel = rel @ jitter(np.random.default_rng([seed, seq_i, 3]), frames)
+  if pose_noise > 0 and drift is not None:
+    rel = drift(np.random.default_rng([seed, seq_i, 2]), frames, pose_noise) @ rel
+
+  def sweeps() -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    for t in range(frames):
+      frng = np.random.default_rng([seed, seq_i, 1, t, 64])
+      pts, lab = hdl64e.simulate_frame(w, poses_w, t, sp, frng, base_drop)
+      yield t, pts, lab
+
+  return rel, sweeps(), w
+
+
+def write_sequence(out: str, seq: str, frames: int, seed: int, pose_noise: float = 0.0,
+                   density: float = 1.0, columns: int | None = None, drift=None,
+                   calib=None) -> dict:
+  """Builds a world for (seed, seq), simulates `frames` sweeps and writes the sequence.
+  `columns` reduces the azimuth resolution (tests); `drift(rng, n, sigma)` and `calib()` come
+  from `simulate` (pose drift and the KITTI-like Tr)."""
+  rel, sweeps, w = sequence_frames(seq, frames, seed, pose_noise, density, columns, drift)
   seq_dir = os.path.join(out, "sequences", seq)
   stats = {"points": 0, "moving": 0, "vehicle_static": 0, "background": 0,
            "scene": w.scene.kind}
-  for t in range(frames):
-    frng = np.random.default_rng([seed, seq_i, 1, t, 64])
-    pts, lab = hdl64e.simulate_frame(w, poses_w, t, sp, frng, base_drop)
+  for t, pts, lab in sweeps:
     kitti_io.write_scan(kitti_io.scan_path(seq_dir, t), pts)
     kitti_io.write_labels(kitti_io.label_path(seq_dir, t), lab)
     s = lab & 0xFFFF
@@ -63,9 +82,6 @@ def write_sequence(out: str, seq: str, frames: int, seed: int, pose_noise: float
     stats["moving"] += int((s >= 251).sum())
     stats["vehicle_static"] += int(np.isin(s, (10, 13, 18, 20)).sum())
     stats["background"] += int(((s >= 40) & (s < 251)).sum())
-  rel = rel @ jitter(np.random.default_rng([seed, seq_i, 3]), frames)
-  if pose_noise > 0 and drift is not None:
-    rel = drift(np.random.default_rng([seed, seq_i, 2]), frames, pose_noise) @ rel
   tr, p = calib()
   kitti_io.write_poses(os.path.join(seq_dir, "poses.txt"), kitti_io.lidar_to_camera_poses(rel, tr))
   kitti_io.write_calib(os.path.join(seq_dir, "calib.txt"), tr, p)

@@ -4,6 +4,8 @@ out/sequences/XX/velodyne/NNNNNN.bin, labels/NNNNNN.label, poses.txt (camera fra
 P_cam = Tr @ P_lidar @ inv(Tr), relative to frame 0), calib.txt (KITTI-like Tr and P0-P3),
 times.txt, and out/synthetic.json (preset, seed, splits, per-sequence statistics).
 Every sequence, test ones included, carries labels: the simulator knows the truth.
+`source.simulated_frames` streams the same frames in memory (nothing written), from the same
+per-sequence generator `sequence_frames`.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ import json
 import multiprocessing
 import os
 import time
+from typing import Iterator
 
 import numpy as np
 
@@ -50,6 +53,13 @@ DATASETS = {
 }
 
 PRESETS = tuple(DATASETS)
+
+# Start method of generate's worker processes. Not "fork": a caller such as train.py has often
+# started JAX (and its thread pools) before it generates data, and forking a multithreaded
+# process can deadlock the child. "spawn" starts each worker as a fresh interpreter, is
+# available on every platform and costs ~0.4 s of imports per worker, nothing next to the
+# seconds a sequence takes; "forkserver" would save only that and is Unix-only.
+START_METHOD = "spawn"
 
 
 def kitti_calib() -> tuple[np.ndarray, dict]:
@@ -117,23 +127,42 @@ def simulate_frame(w: world_lib.World, pose: np.ndarray, t: int, sp: sensor_lib.
   return points, labels
 
 
-def write_sequence(out: str, seq: str, frames: int, sensor: str, seed: int,
-                   pose_noise: float = 0.0, density: float = 1.0) -> dict:
-  """Builds a world for (seed, seq), simulates `frames` frames and writes the sequence."""
+def sequence_frames(seq: str, frames: int, sensor: str, seed: int, pose_noise: float = 0.0,
+                    density: float = 1.0
+                    ) -> tuple[np.ndarray, Iterator[tuple[int, np.ndarray, np.ndarray]], object]:
+  """Simulates one sequence for both write_sequence and `source.simulated_frames`: returns
+  (LiDAR poses [frames, 4, 4] relative to frame 0 as written to poses.txt, drift included; a
+  lazy iterator of (t, points [N, 4] float32, labels [N] uint32); the world)."""
   if sensor == "kitti":
-    return kitti_sim.write_sequence(out, seq, frames, seed, pose_noise, density, drift=_drift,
-                                    calib=kitti_calib)
+    return kitti_sim.sequence_frames(seq, frames, seed, pose_noise, density, drift=_drift)
   sp = sensor_lib.PRESETS[sensor]
   seq_i = int(seq)
   rng = np.random.default_rng([seed, seq_i, 0])
   w = world_lib.build_world(rng, frames, density=density)
   poses_w = w.ego_poses()
   rel = np.linalg.inv(poses_w[0]) @ poses_w                       # LiDAR poses, frame 0 = I
+  if pose_noise > 0:
+    rel = _drift(np.random.default_rng([seed, seq_i, 2]), frames, pose_noise) @ rel
+
+  def sweeps() -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    for t in range(frames):
+      frng = np.random.default_rng([seed, seq_i, 1, t])
+      pts, lab = simulate_frame(w, poses_w[t], t, sp, frng)
+      yield t, pts, lab
+
+  return rel, sweeps(), w
+
+
+def write_sequence(out: str, seq: str, frames: int, sensor: str, seed: int,
+                   pose_noise: float = 0.0, density: float = 1.0) -> dict:
+  """Builds a world for (seed, seq), simulates `frames` frames and writes the sequence."""
+  if sensor == "kitti":
+    return kitti_sim.write_sequence(out, seq, frames, seed, pose_noise, density, drift=_drift,
+                                    calib=kitti_calib)
+  rel, sweeps, w = sequence_frames(seq, frames, sensor, seed, pose_noise, density)
   seq_dir = os.path.join(out, "sequences", seq)
   stats = {"points": 0, "moving": 0, "vehicle_static": 0, "background": 0}
-  for t in range(frames):
-    frng = np.random.default_rng([seed, seq_i, 1, t])
-    pts, lab = simulate_frame(w, poses_w[t], t, sp, frng)
+  for t, pts, lab in sweeps:
     kitti_io.write_scan(kitti_io.scan_path(seq_dir, t), pts)
     kitti_io.write_labels(kitti_io.label_path(seq_dir, t), lab)
     s = lab & 0xFFFF
@@ -141,8 +170,6 @@ def write_sequence(out: str, seq: str, frames: int, sensor: str, seed: int,
     stats["moving"] += int((s >= 251).sum())
     stats["vehicle_static"] += int(np.isin(s, (world_lib.CAR, world_lib.TRUCK)).sum())
     stats["background"] += int((s >= 40).sum() - (s >= 251).sum())
-  if pose_noise > 0:
-    rel = _drift(np.random.default_rng([seed, seq_i, 2]), frames, pose_noise) @ rel
   tr, p = kitti_calib()
   kitti_io.write_poses(os.path.join(seq_dir, "poses.txt"), kitti_io.lidar_to_camera_poses(rel, tr))
   kitti_io.write_calib(os.path.join(seq_dir, "calib.txt"), tr, p)
@@ -153,13 +180,10 @@ def write_sequence(out: str, seq: str, frames: int, sensor: str, seed: int,
   return stats
 
 
-def generate(out: str, preset: str = "small", seed: int = 0, frames: int | None = None,
-             sequences: list[str] | None = None, pose_noise: float = 0.0,
-             workers: int | None = None, verbose: bool = False) -> dict:
-  """Writes the preset's sequences under out/sequences; returns the summary (also in
-  out/synthetic.json). frames overrides every sequence's length; sequences picks a subset of
-  the preset's ids; pose_noise (m/frame) adds drift to the written poses only; workers
-  processes write sequences in parallel (output is identical for any count)."""
+def preset_jobs(preset: str, frames: int | None = None, sequences: list[str] | None = None
+                ) -> tuple[DatasetPreset, dict, dict]:
+  """Checks preset and sequences for generate and the source: (preset, {seq: (split, frames)}
+  picked, {seq: frames to simulate}); ValueError on an unknown preset or sequence."""
   if preset not in DATASETS:
     raise ValueError(f"unknown preset {preset!r}; choose one of {PRESETS}")
   ds = DATASETS[preset]
@@ -170,6 +194,17 @@ def generate(out: str, preset: str = "small", seed: int = 0, frames: int | None 
       raise ValueError(f"preset {preset!r} has no sequences {missing}; it has {sorted(seqs)}")
     seqs = {s: seqs[s] for s in sequences}
   jobs = {s: (frames if frames is not None else n) for s, (_, n) in seqs.items()}
+  return ds, seqs, jobs
+
+
+def generate(out: str, preset: str = "small", seed: int = 0, frames: int | None = None,
+             sequences: list[str] | None = None, pose_noise: float = 0.0,
+             workers: int | None = None, verbose: bool = False) -> dict:
+  """Writes the preset's sequences under out/sequences; returns the summary (also in
+  out/synthetic.json). frames overrides every sequence's length; sequences picks a subset of
+  the preset's ids; pose_noise (m/frame) adds drift to the written poses only; workers
+  processes write sequences in parallel (output is identical for any count)."""
+  ds, seqs, jobs = preset_jobs(preset, frames, sequences)
   workers = workers or min(len(jobs), os.cpu_count() or 1)
   t0 = time.perf_counter()
   stats = {}
@@ -179,7 +214,7 @@ def generate(out: str, preset: str = "small", seed: int = 0, frames: int | None 
       if verbose:
         print(f"sequence {s}: {n} frames", flush=True)
   else:
-    ctx = multiprocessing.get_context("fork")
+    ctx = multiprocessing.get_context(START_METHOD)
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as ex:
       futs = {s: ex.submit(write_sequence, out, s, n, ds.sensor, seed, pose_noise)
               for s, n in jobs.items()}
@@ -200,3 +235,18 @@ def generate(out: str, preset: str = "small", seed: int = 0, frames: int | None 
   with open(os.path.join(out, "synthetic.json"), "w") as f:
     json.dump(summary, f, indent=1)
   return summary
+
+
+def ensure_generated(config) -> None:
+  """Generates the simulator's data set when the config points at the absent default root (data.root,
+  and data.mix_root when a mix is configured); a missing root that is not the simulator's is a
+  one-line DataError."""
+  from streammos_jax.data.training_data import training_roots
+  for root in training_roots(config):
+    if os.path.isdir(os.path.join(root, "sequences")):
+      continue
+    if os.path.normpath(root) != os.path.normpath("data/synthetic") and not root.endswith("synthetic"):
+      raise kitti_io.DataError(f"{root}: no sequences/ folder (give the SemanticKITTI root: "
+                               f"--config.data.root for train.py, --data-root for evaluate.py)")
+    print(f"generating the simulator's '{config.data.synthetic_preset}' data set into {root} ...", flush=True)
+    generate(root, preset=config.data.synthetic_preset, seed=0)

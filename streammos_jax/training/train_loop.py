@@ -10,19 +10,22 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from streammos_jax.checkpoint import store as ckpt_lib
+from streammos_jax.config import stage_config
+from streammos_jax.data.frames import kitti_frames
+from streammos_jax.data.label_maps import movable_lut
 from streammos_jax.data.loader import TrainLoader
 from streammos_jax.data.training_data import open_training_data
-from streammos_jax.training import checkpoint as ckpt_lib
+from streammos_jax.errors import TrainingError
+from streammos_jax.evaluation.metric import confusion, moving_iou
+from streammos_jax.segment import Segmenter
+from streammos_jax.synthetic.simulate import ensure_generated
 from streammos_jax.training import optim
 from streammos_jax.training.logging_utils import MetricWriter
-from streammos_jax.training.train_step import (create_state, data_mesh, jit_train_step, make_train_step,
-                                               put_batch, stage_config)
+from streammos_jax.training.train_step import create_state, data_mesh, jit_train_step, make_train_step, put_batch
 from streammos_jax.training.warm_start import WarmStartError, merge_leaves, warm_start
 from streammos_jax.xla_options import compiler_options
 
-
-class TrainingError(RuntimeError):
-  """Training cannot go on (non-finite loss, missing stage-1 checkpoint, ...)."""
 
 
 def _plan(config, steps_per_epoch: int) -> int:
@@ -50,20 +53,18 @@ def load_stage1_into(state, workdir: str):
   return state.replace(params=params, batch_stats=batch_stats), step_dir
 
 
-def validation_iou(config, params, batch_stats, dataset, max_frames: int) -> dict[str, float]:
-  """Moving IoU of the raw network on the validation frames (streamed, memory carried), and with
-  head 2 the IoU of its movable class against the movable labels (what stage 2 selects on)."""
-  from streammos_jax.data.label_maps import movable_lut
-  from streammos_jax.evaluation.inference import stream_predictions
-  from streammos_jax.evaluation.metric import confusion, moving_iou
+def validation_iou(config, params, batch_stats, frames) -> dict[str, float]:
+  """Moving IoU of the raw network on the validation frames (streamed, memory carried, no TTA),
+  and with head 2 the IoU of its movable class against the movable labels (what stage 2 selects on)."""
+  seg = Segmenter(config, {"params": params, "batch_stats": batch_stats}, tta=False, variants=("raw",))
   conf = np.zeros((3, 3), np.int64)
   conf_movable = np.zeros((3, 3), np.int64)
-  for res in stream_predictions(config, {"params": params, "batch_stats": batch_stats}, dataset,
-                                max_frames=max_frames):
-    if res.truth_N is not None:
-      conf += confusion(res.raw_N, res.truth_N)
-      if res.movable_N is not None:
-        conf_movable += confusion(res.movable_N, movable_lut(dataset.raw_labels(res.seq, res.idx)))
+  for frame, labels in seg.stream(frames):
+    if frame.labels_N is not None:
+      conf += confusion(labels["raw"].astype(np.int32), frame.truth_N)
+      movable = seg.last.prediction.movable_N
+      if movable is not None:
+        conf_movable += confusion(movable, movable_lut(frame.labels_N))
   out = {"val_moving_iou": float(moving_iou(conf))}
   if config.model.head2:
     out["val_movable_iou"] = float(moving_iou(conf_movable))  # class 2 = movable
@@ -73,6 +74,7 @@ def validation_iou(config, params, batch_stats, dataset, max_frames: int) -> dic
 def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
   """Trains one stage into `workdir`, resuming from its latest checkpoint when one exists."""
   config = stage_config(config, stage)
+  ensure_generated(config)
   ckpt_lib.write_config(workdir, config, stage)
   data = open_training_data(config, stage)
   for line in data.lines:
@@ -93,7 +95,7 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
     start_step = int(meta["step"])
   elif stage == 2:
     state, _ = load_stage1_into(state, workdir)
-  elif config.train.get("init_from"):
+  elif config.train.init_from:
     try:
       state, line = warm_start(state, config.train.init_from)
     except WarmStartError as e:
@@ -138,7 +140,8 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
       val_due = val_ds is not None and (
           (epoch_end and (step // steps_per_epoch) % config.train.eval_every_epochs == 0) or is_last)
       if val_due:
-        val = validation_iou(config, state.params, state.batch_stats, val_ds, config.train.val_frames)
+        val = validation_iou(config, state.params, state.batch_stats,
+                             kitti_frames(val_ds.root, val_ds.sequences, config.train.val_frames))
         writer.write(step, val)
         last_iou = val["val_movable_iou" if stage == 2 else "val_moving_iou"]
         bar.write(f"step {step}: " + ", ".join(f"{k} {100 * v:.2f}" for k, v in val.items()))

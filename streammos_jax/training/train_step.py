@@ -16,39 +16,12 @@ from streammos_jax.training.state import TrainState
 BATCH_KEYS = ("feats_BxTxFxPx7", "valid_BxTxFxP", "mos_BxTxP", "movable_BxTxP")
 OPTIONAL_BATCH_KEYS = ("coords_BxTxFxPx4",)   # host-computed grid coordinates (data.features)
 WINDOW_ORDERS = ("newest_first", "oldest_first")
-STAGE2_MODES = ("train", "inference")
-
-
-def stage_config(config, stage: int):
-  """The config with the stage's deltas applied (stage 2: head 2 on, its epochs and batch)."""
-  c = config.copy_and_resolve_references()
-  if stage == 2:
-    c.model.head2 = True
-    # `stage2.frozen_mode`: 'train' (authors: the frozen stage-1 network runs in training mode,
-    # BN on batch statistics with its running statistics updated, dropout on; only its gradients
-    # are stopped) or 'inference' (ours: running BN statistics, no dropout, nothing changes).
-    mode = c.stage2.get("frozen_mode", "train")
-    if mode not in STAGE2_MODES:
-      raise ValueError(f"stage2.frozen_mode={mode!r}; expected one of {STAGE2_MODES}")
-    c.model.freeze_stage1 = mode == "inference"
-    c.train.epochs = c.stage2.epochs
-    c.train.batch_size = c.stage2.batch_size
-    c.train.decay_every_epochs = c.stage2.decay_every_epochs
-  return c
-
-
-def example_window(config, batch_size: int = 1) -> dict:
-  """A zero window of the training shape, for initialisation and shape checks."""
-  f = config.data.num_past_frames + 1
-  p = config.data.points_per_frame
-  return {"feats_BxFxPx7": jnp.zeros((batch_size, f, p, 7), jnp.float32),
-          "valid_BxFxP": jnp.ones((batch_size, f, p), bool)}
 
 
 def create_state(config, stage: int, schedule: Callable, rng: jax.Array) -> tuple[TrainState, optax.GradientTransformation]:
   """A fresh train state (params initialised from `rng`) and its optimiser."""
   init_rng, state_rng = jax.random.split(rng)
-  variables = jax.jit(lambda r: model.init_variables(config, r, example_window(config)))(init_rng)
+  variables = jax.jit(lambda r: model.init_variables(config, r, model.example_window(config)))(init_rng)
   params, batch_stats = variables["params"], variables.get("batch_stats", {})
   tx = optim.make_optimizer(config.train, schedule, params, stage)
   state = TrainState(params=params, batch_stats=batch_stats, opt_state=tx.init(params),
@@ -71,7 +44,7 @@ def make_train_step(config, stage: int, tx: optax.GradientTransformation, schedu
   gradients through the memory across them (backpropagation through time)."""
   run_length = config.data.run_length
   loss_window = losses.stage1_loss if stage == 1 else losses.stage2_loss
-  order = config.data.get("window_order", "newest_first")
+  order = config.data.window_order
   if order not in WINDOW_ORDERS:
     raise ValueError(f"data.window_order={order!r}; expected one of {WINDOW_ORDERS}")
 

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from streammos_jax.training import checkpoint as ckpt_lib
+from streammos_jax.checkpoint import store as ckpt_lib
 
 
 class WarmStartError(RuntimeError):

@@ -4,14 +4,14 @@
 min_samples=min_samples).fit_predict(xyz)` returns (same partition, same cluster numbers, same
 noise), at a cost that grows with the number of points rather than the number of neighbour
 pairs (dense LiDAR objects have hundreds of neighbours per point within 0.3 m). The per-point
-loops are compiled (evaluation/voting_kernels_dbscan.py).
+loops are compiled (voting/kernels_dbscan.py).
 """
 from __future__ import annotations
 
 import numpy as np
 from sklearn.cluster import DBSCAN
 
-from streammos_jax.evaluation.voting_kernels_dbscan import dbscan as _dbscan_kernel
+from streammos_jax.voting.kernels_dbscan import dbscan as _dbscan_kernel
 
 
 def dbscan_labels(xyz_Px3: np.ndarray, eps: float, min_samples: int) -> np.ndarray:

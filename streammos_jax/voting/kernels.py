@@ -1,7 +1,7 @@
 """Compiled per-point loops of long-term voting (numba): memory transform, voxel votes, box votes
-(DBSCAN: voting_kernels_dbscan.py).
+(DBSCAN: kernels_dbscan.py).
 
-Used by evaluation/voting.py and boxes.py. Every float operation is the one the NumPy
+Used by voting/long_term.py and boxes.py. Every float operation is the one the NumPy
 code before it did (float32 voxel keys: (p - crop_min) / voxel_size, truncated; float64 squared
 distances summed x, then y, then z; float64 box comparisons of float32 points). numba compiles
 without fastmath, so LLVM neither reorders nor fuses them into FMAs, and the labels stay bit for

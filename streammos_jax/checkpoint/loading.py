@@ -6,9 +6,9 @@ import os
 import jax
 import numpy as np
 
-from streammos_jax.config import load_config
-from streammos_jax.training import checkpoint as ckpt_lib
-from streammos_jax.training.train_step import example_window, stage_config
+from streammos_jax.checkpoint import store as ckpt_lib
+from streammos_jax.config import load_config, stage_config
+from streammos_jax.model import streammos as model
 
 
 def load_model(checkpoint: str, config_path: str | None = None, stage: int | None = None):
@@ -23,8 +23,7 @@ def load_model(checkpoint: str, config_path: str | None = None, stage: int | Non
   config = load_config(config_path) if config_path else ckpt_lib.read_config(checkpoint, stage)
   config = stage_config(config, stage)
   raw, _ = ckpt_lib.restore_raw(step_dir)
-  from streammos_jax.model import streammos as model
-  expected = jax.eval_shape(lambda r: model.init_variables(config, r, example_window(config)),
+  expected = jax.eval_shape(lambda r: model.init_variables(config, r, model.example_window(config)),
                             jax.random.PRNGKey(0))
   variables = {"params": raw["params"], "batch_stats": raw.get("batch_stats", {})}
   _check_shapes(expected, variables, step_dir, config_path or os.path.join(checkpoint, "config.json"))

@@ -12,7 +12,7 @@ Typical use per frame t (the caller decides whether raw or refined labels go int
 
 Speed (docs/SPEED.md, benchmarks/bench_voting.py): the labels are bit for bit those of the first
 plain-NumPy version, frozen in tests/reference_voting.py and compared against it in
-tests/test_voting_speed.py. All per-point work is compiled with numba (evaluation/voting_kernels*.py,
+tests/test_voting_speed.py. All per-point work is compiled with numba (voting/kernels*.py,
 cached on disk): the memory transform (BLAS's FMA chain in one pass; the BLAS product on one
 thread where that chain differs), voxel keys, key -> voxel lookups and counts, DBSCAN, box tests;
 work arrays are kept between frames (fresh memory costs page faults).
@@ -28,9 +28,9 @@ from typing import Sequence
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
-from streammos_jax.evaluation import voting_kernels as K
-from streammos_jax.evaluation.boxes import box_votes
-from streammos_jax.evaluation.dbscan import dbscan_labels
+from streammos_jax.voting import kernels as K
+from streammos_jax.voting.boxes import box_votes
+from streammos_jax.voting.dbscan import dbscan_labels
 
 STATIC, MOVING = 1, 2
 
@@ -138,7 +138,7 @@ class LongTermMemory:
 
 @functools.lru_cache(maxsize=1)
 def _fused_transform_ok() -> bool:
-  """Whether voting_kernels.transform gives BLAS's bits here: float64 R @ X (X float32) on a probe
+  """Whether kernels.transform gives BLAS's bits here: float64 R @ X (X float32) on a probe
   of 6000 points and 4 rigid transforms, compared entry by entry before the float32 rounding
   (a different FMA order, or no FMA, changes ~20-35 % of these entries), and after it with the
   translation. OpenBLAS's dgemm computes fma(r2, x2, fma(r1, x1, r0 * x0)) on FMA machines

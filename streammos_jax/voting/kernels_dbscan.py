@@ -1,14 +1,14 @@
-"""Compiled DBSCAN for instance voting (numba; evaluation/dbscan.py gives the rules it follows).
+"""Compiled DBSCAN for instance voting (numba; voting/dbscan.py gives the rules it follows).
 
 Distances are float64 squared differences summed x, then y, then z and compared with eps * eps,
-as scikit-learn's KD-tree does; compiled without fastmath (evaluation/voting_kernels.py), so the
+as scikit-learn's KD-tree does; compiled without fastmath (voting/kernels.py), so the
 labels are scikit-learn's bit for bit.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from streammos_jax.evaluation.voting_kernels import _jit
+from streammos_jax.voting.kernels import _jit
 
 
 @_jit

@@ -14,11 +14,12 @@ from typing import Any
 
 import jax
 import numpy as np
+import ml_collections
 import orbax.checkpoint as ocp
 
+from streammos_jax.config import upgrade_config
+from streammos_jax.errors import CheckpointError
 
-class CheckpointError(RuntimeError):
-  """A checkpoint is missing, unreadable, or from another configuration."""
 
 
 def _options(max_to_keep: int, best: bool) -> ocp.CheckpointManagerOptions:
@@ -126,8 +127,8 @@ def write_config(workdir: str, config, stage: int) -> None:
 
 
 def read_config(workdir: str, stage: int | None = None):
-  """The ConfigDict saved next to a checkpoint (that stage's, else the workdir's)."""
-  import ml_collections
+  """The ConfigDict saved next to a checkpoint (that stage's, else the workdir's), upgraded to
+  today's keys (`config.upgrade_config`)."""
   path = os.path.join(workdir, "config.json")
   if stage is not None and os.path.isfile(os.path.join(workdir, f"stage{stage}", "config.json")):
     path = os.path.join(workdir, f"stage{stage}", "config.json")
@@ -135,6 +136,7 @@ def read_config(workdir: str, stage: int | None = None):
     raise CheckpointError(f"{path}: missing (is {workdir} a workdir written by train.py?)")
   try:
     with open(path) as f:
-      return ml_collections.ConfigDict(json.load(f))
+      saved = ml_collections.ConfigDict(json.load(f))
   except (OSError, ValueError) as e:
     raise CheckpointError(f"{path}: unreadable config ({e})") from None
+  return upgrade_config(saved, path)

@@ -1,11 +1,11 @@
-"""Votes inside axis-aligned boxes, for instance voting (evaluation/voting.py, docs/SPEED.md).
+"""Votes inside axis-aligned boxes, for instance voting (voting/long_term.py, docs/SPEED.md).
 
 `box_votes(lo, hi, sets)` counts, per box k, the points of `sets` with label 2 (moving) and with
 label 1 (static) that lie inside [lo_k, hi_k] (bounds inclusive, float32 points compared as
 float64 numbers). Instead of one scan of every point per box, a 2-D owner grid names per cell
 the box whose footprint may touch it (or 'several'): a point is tested against its cell's box
 only, the few points in cells of several boxes against every box. One compiled pass per set
-(evaluation/voting_kernels.py: owner_grid, box_votes).
+(voting/kernels.py: owner_grid, box_votes).
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from typing import Iterable
 
 import numpy as np
 
-from streammos_jax.evaluation import voting_kernels as K
+from streammos_jax.voting import kernels as K
 
 
 def box_votes(lo_Kx3: np.ndarray, hi_Kx3: np.ndarray, sets: Iterable) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,157 @@
+"""The network as a per-scan predictor: eval windows, the jitted step, the feature memory, TTA.
+
+`NetworkPredictor` keeps the last F scans of the current sequence (the window, data/window.py)
+and the short-term feature memory that the jitted step carries from frame to frame. The memory
+starts from the learned embedding at the first frame and then runs on across sequences as the
+released code does (`eval.feature_memory_reset = 'never'`), or restarts at every sequence
+('sequence', ours), and optionally every `eval.feature_memory_reset_every` frames (memory probes).
+With test-time augmentation (`eval.tta`) the four x/y flips run as a batch of four, each with its
+own memory, and their softmax outputs are averaged.
+
+Windows come padded to a bucketed point count (`window.eval_pad_size`); the jitted step compiles
+once per bucket it meets (jax.jit keys its cache on the input shapes) and the memory's shape does
+not depend on it, so a stream may switch buckets from one scan to the next.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import numpy as np
+
+from streammos_jax.data.features import point_coords, point_features
+from streammos_jax.data.window import ScanHistory, eval_window, scan_frame
+from streammos_jax.errors import ConfigError
+from streammos_jax.model import streammos as model
+from streammos_jax.xla_options import compiler_options
+
+FLIPS = ((1.0, 1.0), (-1.0, 1.0), (1.0, -1.0), (-1.0, -1.0))
+RESETS = ("never", "sequence")
+RAW_LABELS = ("argmax3", "static_moving")
+
+
+@dataclasses.dataclass
+class Prediction:
+  """What a predictor says about every point of one scan."""
+  raw_N: np.ndarray             # int32 MOS label per point (0 where the predictor saw no point)
+  probs_Nx3: np.ndarray         # float32 motion softmax per point (zeros where unseen)
+  movable_N: np.ndarray | None  # int32 movable label per point (head 2), else None
+  pad_points: int               # points per frame the network ran at (its bucket); 0: no network
+  net_ms: float                 # dispatch to result ready
+
+
+def make_eval_step(config):
+  """Jitted `(variables, memory, window) -> (motion_probs, movable_probs, new_memory)`."""
+  head2 = bool(config.model.head2)
+
+  def step(variables, memory, window):
+    outputs, new_memory, _ = model.stream_step(config, variables["params"], variables["batch_stats"], memory,
+                                               window, train=False, rng=jax.random.PRNGKey(0))
+    motion = jax.nn.softmax(outputs["motion_BxPx3"], axis=-1).mean(axis=0)
+    movable = jax.nn.softmax(outputs["movable_BxPx3"], axis=-1).mean(axis=0) if head2 else None
+    return motion, movable, new_memory
+
+  return jax.jit(step, compiler_options=compiler_options(config))
+
+
+def num_compilations(step_fn) -> int:
+  """How many input shapes a step from `make_eval_step` has been compiled for (-1: unknown)."""
+  size = getattr(step_fn, "_cache_size", None)
+  return int(size()) if callable(size) else -1
+
+
+def flip_window(window: dict, config, tta: bool) -> dict:
+  """Adds the batch axis; with TTA, four flipped copies (features and grid coordinates
+  recomputed after the flip, as the authors' `form_batch_tta`)."""
+  feats, valid = window["feats_FxPx7"], window["valid_FxP"]
+  coords = window.get("coords_FxPx4")
+  if not tta:
+    out = {"feats_BxFxPx7": feats[None], "valid_BxFxP": valid[None]}
+    if coords is not None:
+      out["coords_BxFxPx4"] = coords[None]
+    return out
+  fs, cs = [], []
+  for sx, sy in FLIPS:
+    xyz = (feats[..., :3] * np.array([sx, sy, 1.0], np.float32)).reshape(-1, 3)
+    f = point_features(xyz, feats[..., 3].reshape(-1), config.grid).reshape(feats.shape)
+    fs.append(np.where(valid[..., None], f, 0.0).astype(np.float32))
+    if coords is not None:
+      c = point_coords(xyz, config.grid, config.sensor).reshape(coords.shape)
+      cs.append(np.where(valid[..., None], c, 0.0).astype(np.float32))
+  out = {"feats_BxFxPx7": np.stack(fs), "valid_BxFxP": np.stack([valid] * 4)}
+  if cs:
+    out["coords_BxFxPx4"] = np.stack(cs)
+  return out
+
+
+def point_labels(probs_PxK: np.ndarray, raw_label: str) -> np.ndarray:
+  """Class per point from softmax outputs: 'argmax3' [code] over all three classes (class 0,
+  unknown, can win); 'static_moving' (ours) over static and moving only."""
+  if raw_label == "argmax3":
+    return probs_PxK.argmax(-1).astype(np.int32)
+  return (1 + probs_PxK[:, 1:].argmax(-1)).astype(np.int32)   # class 0 never predicted
+
+
+def check_eval_switches(config) -> None:
+  """ConfigError for a bad `eval.feature_memory_reset` or `eval.raw_label`."""
+  if config.eval.feature_memory_reset not in RESETS:
+    raise ConfigError(f"eval.feature_memory_reset={config.eval.feature_memory_reset!r}; expected one of {RESETS}")
+  if config.eval.raw_label not in RAW_LABELS:
+    raise ConfigError(f"eval.raw_label={config.eval.raw_label!r}; expected one of {RAW_LABELS}")
+
+
+@dataclasses.dataclass
+class _Prepared:
+  batch: dict
+  index_P: np.ndarray
+  num_points: int
+  new_sequence: bool
+
+
+class NetworkPredictor:
+  """The trained network on one scan at a time (module docstring)."""
+
+  def __init__(self, config, variables, tta: bool, step_fn=None):
+    check_eval_switches(config)
+    self.config = config
+    self.head2 = bool(config.model.head2)
+    self.tta = bool(tta)
+    self.variables = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+    self.step_fn = step_fn or make_eval_step(config)
+    self._history = ScanHistory(int(config.data.num_past_frames) + 1)
+    self._memory = None
+    self._since_reset = 0
+
+  def prepare(self, points_Nx4: np.ndarray, pose_4x4: np.ndarray, new_sequence: bool, name: str = "") -> _Prepared:
+    """Host work of one scan (may run ahead in another thread, in scan order): its window."""
+    if new_sequence:
+      self._history.reset()
+    window = eval_window(self._history.push(scan_frame(points_Nx4, pose_4x4)), self.config, name=name)
+    return _Prepared(flip_window(window, self.config, self.tta), window["index_P"], window["num_points"],
+                     new_sequence)
+
+  def predict(self, prep: _Prepared) -> Prediction:
+    """Runs the step on a prepared scan, carrying the feature memory."""
+    e = self.config.eval
+    restart = prep.new_sequence and (self._memory is None or e.feature_memory_reset == "sequence")
+    if restart or self._memory is None or (0 < e.feature_memory_reset_every <= self._since_reset):
+      self._memory = model.initial_memory(self.variables["params"], self.config, 4 if self.tta else 1)
+      self._since_reset = 0
+    self._since_reset += 1
+    t0 = time.perf_counter()
+    motion, movable, self._memory = self.step_fn(self.variables, self._memory, prep.batch)
+    motion = np.asarray(motion)
+    movable = None if movable is None else np.asarray(movable)
+    net_ms = (time.perf_counter() - t0) * 1e3
+    n, index = prep.num_points, prep.index_P
+    keep = index >= 0
+    probs = np.zeros((n, 3), np.float32)
+    probs[index[keep]] = motion[keep]
+    raw = np.zeros(n, np.int32)
+    raw[index[keep]] = point_labels(motion[keep], e.raw_label)
+    mov = None
+    if movable is not None:
+      mov = np.zeros(n, np.int32)
+      mov[index[keep]] = point_labels(movable[keep], e.raw_label)
+    return Prediction(raw, probs, mov, int(index.shape[-1]), net_ms)

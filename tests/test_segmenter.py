@@ -1,0 +1,138 @@
+"""The Segmenter's contract: one scan per call, causal, its reset rules, its inputs checked."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from streammos_jax.data.frames import kitti_frames
+from streammos_jax.errors import ConfigError
+from streammos_jax.segment import Segmenter
+
+
+@pytest.fixture(scope="module")
+def seg_parts(two_stage_workdir):
+  from streammos_jax.checkpoint.loading import load_model
+  config, variables, stage, _ = load_model(two_stage_workdir)
+  assert stage == 2
+  return config, variables
+
+
+def _frames(root, seqs):
+  return list(kitti_frames(root, seqs))
+
+
+def test_calls_one_by_one_equal_the_stream(seg_parts, tiny_root):
+  """`seg(points, pose)` per scan with `reset()` at each sequence gives the labels of `stream()`."""
+  config, variables = seg_parts
+  frames = _frames(tiny_root, ["00", "01"])
+  streamed = [labels for _, labels in Segmenter(config, variables).stream(frames)]
+  seg = Segmenter(config, variables)
+  prev = None
+  for frame, want in zip(frames, streamed):
+    if frame.seq != prev:
+      seg.reset()
+      prev = frame.seq
+    got = seg(frame.points_Nx4, frame.pose_4x4)
+    assert sorted(got) == ["V", "VI", "raw"]
+    for v in got:
+      assert got[v].dtype == np.uint8 and got[v].shape == (frame.points_Nx4.shape[0],)
+      np.testing.assert_array_equal(got[v], want[v])
+    t = seg.last.timings
+    assert t["total_ms"] >= t["network_ms"] > 0 and t["voting_ms"] >= 0
+  assert set(seg.timing_ms()) >= {"network_median", "voting_median", "total_median"}
+
+
+def test_causal_a_later_scan_changes_no_earlier_label(seg_parts, tiny_root):
+  config, variables = seg_parts
+  frames = _frames(tiny_root, ["00"])
+  seg = Segmenter(config, variables)
+  first = [seg(f.points_Nx4, f.pose_4x4) for f in frames[:3]]
+  seg2 = Segmenter(config, variables)
+  for f, want in zip(frames, first + [None] * 3):
+    got = seg2(f.points_Nx4, f.pose_4x4)
+    if want is not None:
+      for v in want:
+        np.testing.assert_array_equal(got[v], want[v])
+
+
+def test_reset_rules(seg_parts, tiny_root):
+  """reset(): scan history and voting memory restart; the feature memory follows
+  eval.feature_memory_reset ('never' [code] keeps it, 'sequence' restarts it)."""
+  config, variables = seg_parts
+  a, b = _frames(tiny_root, ["00"]), _frames(tiny_root, ["01"])
+  fresh = Segmenter(config, variables)
+  want_fresh = fresh(b[0].points_Nx4, b[0].pose_4x4)
+  probs_fresh = fresh.last.prediction.probs_Nx3
+  results = {}
+  for mode in ("never", "sequence"):
+    cfg = config.copy_and_resolve_references()
+    cfg.eval.feature_memory_reset = mode
+    seg = Segmenter(cfg, variables)
+    for f in a:
+      seg(f.points_Nx4, f.pose_4x4)
+    seg.reset()
+    results[mode] = (seg(b[0].points_Nx4, b[0].pose_4x4), seg.last.prediction.probs_Nx3)
+  labels_seq, probs_seq = results["sequence"]
+  np.testing.assert_array_equal(probs_seq, probs_fresh)        # as if the stream began here
+  for v in want_fresh:
+    np.testing.assert_array_equal(labels_seq[v], want_fresh[v])
+  assert not np.array_equal(results["never"][1], probs_fresh)  # the memory ran on
+
+
+def test_variants_and_bad_input(seg_parts, stage1_workdir):
+  config, variables = seg_parts
+  seg = Segmenter(config, variables, variants=("raw", "V", "VI", "I"))
+  out = seg(np.zeros((10, 4), np.float32) + [5.0, 0.0, 0.0, 0.1], np.eye(4))
+  assert sorted(out) == ["I", "V", "VI", "raw"]
+  with pytest.raises(ValueError, match=r"expected points \[N, 4\]"):
+    seg(np.zeros((10, 3), np.float32), np.eye(4))
+  stage1 = Segmenter.from_checkpoint(stage1_workdir)
+  assert stage1.variants == ("raw", "V")
+  with pytest.raises(ConfigError, match="stage-2"):
+    Segmenter.from_checkpoint(stage1_workdir, variants=("VI",))
+  with pytest.raises(ConfigError, match="eval.nope"):
+    Segmenter.from_checkpoint(stage1_workdir, nope=3)
+  assert Segmenter.from_checkpoint(stage1_workdir, vote_frames=3).config.eval.vote_frames == 3
+
+
+def test_old_checkpoint_config_is_upgraded(stage1_workdir, tmp_path, capsys):
+  """A config.json written before the rename (eval.memory_frames ...) loads with the new names."""
+  import shutil
+  old = str(tmp_path / "old")
+  shutil.copytree(stage1_workdir, old)
+  for path in (os.path.join(old, "config.json"), os.path.join(old, "stage1", "config.json")):
+    with open(path) as f:
+      c = json.load(f)
+    c["eval"]["memory_frames"] = c["eval"].pop("vote_frames")
+    c["eval"]["reset_memory"] = c["eval"].pop("feature_memory_reset")
+    del c["eval"]["ibv_counts"]
+    with open(path, "w") as f:
+      json.dump(c, f)
+  seg = Segmenter.from_checkpoint(old)
+  err = capsys.readouterr().err
+  assert "older config upgraded" in err and "eval.memory_frames -> eval.vote_frames" in err
+  assert "eval.ibv_counts from configs/tiny.py" in err
+  assert seg.config.eval.vote_frames == c["eval"]["memory_frames"] and seg.config.eval.ibv_counts == "raw"
+
+
+def test_top_level_import():
+  import streammos_jax
+  assert streammos_jax.Segmenter is Segmenter
+
+
+def test_online_example_is_the_readme_script_and_runs(stage1_workdir, tiny_root):
+  import subprocess
+  import sys
+  from conftest import REPO_ROOT
+  script = open(os.path.join(REPO_ROOT, "examples", "online.py")).read()
+  readme = open(os.path.join(REPO_ROOT, "README.md")).read()
+  assert "```python\n" + script.rstrip("\n") + "\n```" in readme
+  r = subprocess.run([sys.executable, os.path.join(REPO_ROOT, "examples", "online.py"), stage1_workdir,
+                      os.path.join(tiny_root, "sequences", "01")], capture_output=True, text=True, cwd=REPO_ROOT,
+                     timeout=600)
+  assert r.returncode == 0, r.stderr
+  lines = r.stdout.strip().splitlines()
+  assert len(lines) == 5 and all("network" in x and "total" in x for x in lines)
