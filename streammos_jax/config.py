@@ -71,15 +71,20 @@ def missing_keys(config) -> list[str]:
   return sorted(_leaf_keys(reference_config()) - _keys(config))
 
 
+def check_complete(config, source: str) -> None:
+  """One-line ConfigError naming `source` when the config lacks keys of the reference config."""
+  lost = missing_keys(config)
+  if lost:
+    raise ConfigError(f"{source}: lacks config key(s) {', '.join(lost)} (start from "
+                      f"configs/{REFERENCE}.py's get_config())")
+
+
 def load_config(path: str) -> ml_collections.ConfigDict:
   """Imports a config file by path and returns its `get_config()`, checked to be complete."""
   if not os.path.isfile(path):
     raise FileNotFoundError(f"{path}: config file not found")
   config = _import_config(path)
-  lost = missing_keys(config)
-  if lost:
-    raise ConfigError(f"{path}: lacks config key(s) {', '.join(lost)} (start from "
-                      f"configs/{REFERENCE}.py's get_config())")
+  check_complete(config, path)
   return config
 
 

@@ -63,18 +63,35 @@ def open_sequence(root: str, seq: str) -> SequenceInfo:
   return SequenceInfo(seq, path, indices, poses, labelled)
 
 
-def kitti_frames(root: str, sequences: Sequence[str], max_frames: int = -1) -> Iterator[Frame]:
-  """The frames of `root/sequences/<seq>` for each sequence in turn (all opened first, so a bad
-  folder is reported before the first scan); `max_frames` > 0 stops after that many in all."""
-  infos = [open_sequence(root, str(s)) for s in sequences]
-  count = 0
-  for info in infos:
-    for idx in info.indices:
-      if 0 < max_frames <= count:
-        return
-      scan_path = kitti_io.scan_path(info.path, idx)
-      points = kitti_io.read_scan(scan_path)
-      labels = (kitti_io.read_labels(kitti_io.label_path(info.path, idx), points.shape[0])
-                if idx in info.labelled else None)
-      yield Frame(info.name, idx, points, info.poses_Sx4x4[idx].copy(), labels, f"{idx:06d}")
-      count += 1
+class KittiFrames:
+  """The frames of `root/sequences/<seq>` for each sequence in turn; a plain iterable with a length.
+
+  Every sequence is opened when this is made, so a bad folder is reported before the first scan;
+  `max_frames` > 0 stops after that many frames in all.
+  """
+
+  def __init__(self, root: str, sequences: Sequence[str], max_frames: int = -1):
+    self.root = root
+    self.infos = [open_sequence(root, str(s)) for s in sequences]
+    self.max_frames = int(max_frames)
+
+  def __len__(self) -> int:
+    n = sum(len(i.indices) for i in self.infos)
+    return n if self.max_frames <= 0 else min(n, self.max_frames)
+
+  def __iter__(self) -> Iterator[Frame]:
+    count = 0
+    for info in self.infos:
+      for idx in info.indices:
+        if 0 < self.max_frames <= count:
+          return
+        points = kitti_io.read_scan(kitti_io.scan_path(info.path, idx))
+        labels = (kitti_io.read_labels(kitti_io.label_path(info.path, idx), points.shape[0])
+                  if idx in info.labelled else None)
+        yield Frame(info.name, idx, points, info.poses_Sx4x4[idx].copy(), labels, f"{idx:06d}")
+        count += 1
+
+
+def kitti_frames(root: str, sequences: Sequence[str], max_frames: int = -1) -> KittiFrames:
+  """The SemanticKITTI source (see KittiFrames)."""
+  return KittiFrames(root, sequences, max_frames)

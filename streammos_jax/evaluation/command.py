@@ -5,7 +5,7 @@ from typing import Sequence
 
 from streammos_jax.checkpoint.loading import load_model
 from streammos_jax.config import apply_overrides
-from streammos_jax.data.frames import kitti_frames, open_sequence
+from streammos_jax.data.frames import kitti_frames
 from streammos_jax.data.training_data import split_root
 from streammos_jax.evaluation.run import evaluate
 from streammos_jax.segment import Segmenter
@@ -28,10 +28,8 @@ def run_evaluation(checkpoint: str, *, config_path: str | None = None, stage: in
     root = data_root or split_root(config, split)
   if not data_root:
     ensure_generated(config)
-  total = sum(len(open_sequence(root, s).indices) for s in seqs)
-  total = total if max_frames <= 0 else min(total, max_frames)
+  frames = kitti_frames(root, seqs, max_frames)
   seg = Segmenter(config, variables, tta=tta)
-  result = evaluate(seg, kitti_frames(root, seqs, max_frames), out_dir=out_dir, render_dir=render_dir,
-                    progress=progress, total=total)
+  result = evaluate(seg, frames, out_dir=out_dir, render_dir=render_dir, progress=progress)
   result.update({"checkpoint": step_dir, "stage": stage, "data_root": root, "sequences": seqs})
   return result

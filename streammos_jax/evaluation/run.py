@@ -94,9 +94,12 @@ def evaluate(seg: Segmenter, frames: Iterable[Frame], *, out_dir: str | None = N
              sinks: Sequence = ()) -> dict:
   """Streams `frames` through `seg`; returns IoUs, precision and recall per variant, and timings.
 
-  `sinks` are more objects with `add(frame, labels, seg)` (extra statistics).
+  `sinks` are more objects with `add(frame, labels, seg)` (extra statistics); `total` (the progress
+  bar's) defaults to `len(frames)` where the source has one.
   """
   from tqdm import tqdm
+  if total is None and hasattr(frames, "__len__"):
+    total = len(frames)
   scorer = Scorer(seg.variants)
   final = final_variant(seg.variants)
   all_sinks = [scorer] + ([PredictionWriter(out_dir, final)] if out_dir else [])

@@ -102,10 +102,13 @@ def folder_frames(folder: ScanFolder, poses_Sx4x4: np.ndarray) -> Iterator[Frame
   """The folder's scans as one sequence (SEQ), frame numbers 0..S-1 in time order, with labels
   where a .label file exists; a file found unreadable mid-run is a one-line DataError."""
   poses = np.asarray(poses_Sx4x4, np.float64)
-  if poses.shape != (len(folder.files), 4, 4):
+  if poses.shape != (len(folder.files), 4, 4):   # checked now, not at the first scan
     raise DataError(f"{folder.path}: {poses.shape[0]} poses for {len(folder.files)} scans")
-  for k, (path, stem) in enumerate(zip(folder.files, folder.stems)):
-    points, _ = formats.read_points(path)
-    label_path = folder.label_files.get(k)
-    labels = kitti_io.read_labels(label_path, folder.num_points[k]) if label_path else None
-    yield Frame(SEQ, k, points, poses[k].copy(), labels, stem)
+
+  def frames() -> Iterator[Frame]:
+    for k, (path, stem) in enumerate(zip(folder.files, folder.stems)):
+      points, _ = formats.read_points(path)
+      label_path = folder.label_files.get(k)
+      labels = kitti_io.read_labels(label_path, folder.num_points[k]) if label_path else None
+      yield Frame(SEQ, k, points, poses[k].copy(), labels, stem)
+  return frames()
