@@ -14,10 +14,8 @@ import dataclasses
 import numpy as np
 
 from streammos_jax.synthetic import world as world_lib
+from streammos_jax.synthetic.classes import OTHER_GROUND, PARKING, ROAD, SIDEWALK, TERRAIN
 
-ROAD, PARKING, SIDEWALK, OTHER_GROUND = 40, 44, 48, 49
-BUILDING, FENCE, OTHER_STRUCTURE = 50, 51, 52
-VEGETATION, TRUNK, TERRAIN, POLE, SIGN, OTHER_OBJECT = 70, 71, 72, 80, 81, 99
 
 # Albedo (median of the remission model's input) and range-noise roughness (m) per ground class.
 GROUND_ALBEDO = {ROAD: 0.31, PARKING: 0.29, SIDEWALK: 0.35, OTHER_GROUND: 0.36, TERRAIN: 0.40}

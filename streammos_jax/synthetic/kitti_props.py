@@ -10,9 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from streammos_jax.synthetic import kitti_cast
-from streammos_jax.synthetic.kitti_ground import (BUILDING, FENCE, OTHER_OBJECT,
-                                                  OTHER_STRUCTURE, POLE, SIDEWALK, SIGN, TRUNK,
-                                                  VEGETATION)
+from streammos_jax.synthetic.classes import (BUILDING, FENCE, OTHER_OBJECT, OTHER_STRUCTURE,
+                                             POLE, SIDEWALK, SIGN, TRUNK, VEGETATION)
 
 
 class Props:

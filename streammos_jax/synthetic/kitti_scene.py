@@ -17,8 +17,9 @@ import dataclasses
 import numpy as np
 
 from streammos_jax.synthetic import kitti_cast, objects, world as world_lib
-from streammos_jax.synthetic.kitti_ground import (OTHER_GROUND, PARKING, ROAD, SIDEWALK,
-                                                  TERRAIN, Bands, GroundMap, KittiGround)
+from streammos_jax.synthetic.classes import (BICYCLE, OTHER_GROUND, PARKING, ROAD, SIDEWALK,
+                                             TERRAIN)
+from streammos_jax.synthetic.kitti_ground import Bands, GroundMap, KittiGround
 from streammos_jax.synthetic.kitti_props import Props
 
 SCENES = ("residential", "city", "highway")
@@ -264,7 +265,7 @@ def _stretch_props(p: Props, kind, gmap, side, x0, x1, rh, info):
       for k in range(int(rng.integers(2, 7))):
         parts, _, _ = objects.bicycle(rng)
         wx, wy = p.xy(x + 0.7 * k, side * (lot - 1.2))
-        objects.place(p.b, parts, objects.BICYCLE, p.new_inst(), wx, wy, p.z(wx, wy),
+        objects.place(p.b, parts, BICYCLE, p.new_inst(), wx, wy, p.z(wx, wy),
                       p.yaw(x) + side * np.pi / 2)
   if rng.random() < 0.1:
     x = rng.uniform(x0, x1)

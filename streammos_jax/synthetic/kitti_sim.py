@@ -15,7 +15,7 @@ from typing import Iterator
 import numpy as np
 
 from streammos_jax.data import kitti_io
-from streammos_jax.synthetic import hdl64e, kitti_world
+from streammos_jax.synthetic import classes, hdl64e, kitti_world
 
 SENSOR = hdl64e.KittiSensor()
 SCENE_OF = {"11": "residential", "12": "city", "13": "highway", "14": "residential",
@@ -77,11 +77,8 @@ def write_sequence(out: str, seq: str, frames: int, seed: int, pose_noise: float
   for t, pts, lab in sweeps:
     kitti_io.write_scan(kitti_io.scan_path(seq_dir, t), pts)
     kitti_io.write_labels(kitti_io.label_path(seq_dir, t), lab)
-    s = lab & 0xFFFF
-    stats["points"] += int(s.size)
-    stats["moving"] += int((s >= 251).sum())
-    stats["vehicle_static"] += int(np.isin(s, (10, 13, 18, 20)).sum())
-    stats["background"] += int(((s >= 40) & (s < 251)).sum())
+    for k, n in classes.frame_stats(lab & 0xFFFF).items():
+      stats[k] += n
   tr, p = calib()
   kitti_io.write_poses(os.path.join(seq_dir, "poses.txt"), kitti_io.lidar_to_camera_poses(rel, tr))
   kitti_io.write_calib(os.path.join(seq_dir, "calib.txt"), tr, p)

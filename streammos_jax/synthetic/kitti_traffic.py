@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from streammos_jax.synthetic import kitti_cast, objects
+from streammos_jax.synthetic import classes, kitti_cast, objects
 from streammos_jax.synthetic import world as world_lib
 from streammos_jax.synthetic.kitti_scene import Scene
 
@@ -53,21 +53,21 @@ class Agents:
 def vehicle_kind(rng, scene_kind):
   u = rng.random()
   if scene_kind == "residential":                  # no trucks or buses in the side streets
-    return objects.CAR if u < 0.92 else (objects.OTHER_VEHICLE if u < 0.98
-                                         else objects.MOTORCYCLIST)
+    return classes.CAR if u < 0.92 else (classes.OTHER_VEHICLE if u < 0.98
+                                         else classes.MOTORCYCLIST)
   if u < 0.84:
-    return objects.CAR
+    return classes.CAR
   if u < 0.91:
-    return objects.OTHER_VEHICLE
+    return classes.OTHER_VEHICLE
   if u < 0.96:
-    return objects.TRUCK
+    return classes.TRUCK
   if u < 0.99:
-    return objects.BUS if scene_kind == "city" else objects.TRUCK
-  return objects.MOTORCYCLIST
+    return classes.BUS if scene_kind == "city" else classes.TRUCK
+  return classes.MOTORCYCLIST
 
 
 def thing(rng, kind):
-  if kind == objects.MOTORCYCLIST:
+  if kind == classes.MOTORCYCLIST:
     return objects.cyclist(rng, motor=True)
   return objects.vehicle(rng, kind)
 
@@ -82,8 +82,8 @@ def parked(rng, scene: Scene, inst0: int, density: float) -> None:
         continue
       x = st.x0 + rng.uniform(0.0, 4.0)
       while x < st.x1:
-        kind = objects.CAR if rng.random() < 0.93 else (
-            objects.OTHER_VEHICLE if rng.random() < 0.6 else objects.TRUCK)
+        kind = classes.CAR if rng.random() < 0.93 else (
+            classes.OTHER_VEHICLE if rng.random() < 0.6 else classes.TRUCK)
         parts, length, _ = objects.vehicle(rng, kind)
         xc = x + length / 2
         if xc + length / 2 < st.x1 and not scene.gmap.near_crossing(xc, scene.gmap.cross_half
@@ -105,7 +105,7 @@ def parked(rng, scene: Scene, inst0: int, density: float) -> None:
             wx, wy = road.to_world(x, side * (lot + rng.uniform(1.0, 3.0)))
             z = float(scene.ground.height(np.array([wx]), np.array([wy]))[0])
             p_inst += 1
-            objects.place(scene.builder, parts, objects.CAR, p_inst, float(wx), float(wy), z,
+            objects.place(scene.builder, parts, classes.CAR, p_inst, float(wx), float(wy), z,
                           float(road.heading(x)) + side * np.pi / 2 + rng.normal(0, 0.1))
 
 
@@ -129,7 +129,7 @@ def cross_traffic(rng, scene: Scene, ag: Agents, t_total: float, stop_u: list) -
           parts, length, _ = objects.car(rng)
           hold = (0.0, rng.uniform(0.0, t_total)) if (not inbound and u < 8.0) else (
               np.inf, np.inf)
-          ag.add(objects.CAR, lane, u, rng.uniform(4.0, 10.0), length, 1.5, hold,
+          ag.add(classes.CAR, lane, u, rng.uniform(4.0, 10.0), length, 1.5, hold,
                  "cross_in" if inbound else "cross_out", parts)
           u += length + rng.uniform(6.0, 30.0)
         stop_u.append(np.array([length_cross - gmap.road_half - 5.0]) if inbound
@@ -150,7 +150,7 @@ def pedestrians(rng, scene: Scene, ag: Agents, spacing, density, t_total) -> Non
       while u < hi:
         v = 0.0 if rng.random() < 0.25 else rng.uniform(0.6, 1.7)
         parts, _, _ = objects.person(rng)
-        ag.add(objects.PERSON, lane, u, v, 0.5, 0.0, ag.hold(0.3, t_total), "ped", parts)
+        ag.add(classes.PERSON, lane, u, v, 0.5, 0.0, ag.hold(0.3, t_total), "ped", parts)
         u += rng.uniform(*spacing) / density
   for _ in range(int(rng.integers(0, 3))):
     x = rng.uniform(-30.0, 60.0)
@@ -160,7 +160,7 @@ def pedestrians(rng, scene: Scene, ag: Agents, spacing, density, t_total) -> Non
     origin = np.array(road.to_world(x, -s * (scene.gmap.road_half + 3.0)))
     lane = ag.lane(world_lib.Lane("straight", origin=tuple(origin), direction=tuple(s * n_vec)))
     parts, _, _ = objects.person(rng)
-    ag.add(objects.PERSON, lane, -rng.uniform(0.0, 8.0), rng.uniform(0.7, 1.5), 0.5, 0.0,
+    ag.add(classes.PERSON, lane, -rng.uniform(0.0, 8.0), rng.uniform(0.7, 1.5), 0.5, 0.0,
            ag.hold(0.5, t_total), "ped", parts)
 
 

@@ -16,14 +16,15 @@ import dataclasses
 
 import numpy as np
 
-from streammos_jax.synthetic import kitti_traffic, objects
+from streammos_jax.synthetic import classes, kitti_traffic, objects
 from streammos_jax.synthetic import world as world_lib
-from streammos_jax.synthetic.kitti_ground import TERRAIN, VEGETATION, TabulatedGround
+from streammos_jax.synthetic.classes import TERRAIN, VEGETATION
+from streammos_jax.synthetic.kitti_ground import TabulatedGround
 from streammos_jax.synthetic.kitti_scene import Scene, build_scene
 
 DT = world_lib.DT
 MOVING_SPEED = world_lib.MOVING_SPEED
-_MOVING = objects.moving_lut()
+_MOVING = classes.moving_lut()
 _ROUGH = np.zeros(260)
 _ROUGH[[VEGETATION, TERRAIN]] = 0.03
 
@@ -170,7 +171,7 @@ def build_kitti_world(rng: np.random.Generator, frames: int, warmup: int = 30,
           v0 = rng.uniform(1.0, 3.0)                 # slow movers: creeping, searching
         if is_ego:
           v0 = max(min(v0, 0.8 * ego_v0), 1.0) if u < 0 else max(v0, ego_v0 + 1.5)
-        ag.add(kind, lane, u, v0, length, 1.0 if kind in (objects.TRUCK, objects.BUS) else 1.6,
+        ag.add(kind, lane, u, v0, length, 1.0 if kind in (classes.TRUCK, classes.BUS) else 1.6,
                ag.hold(0.15, t_total), "veh", parts)
       u += rng.uniform(*cfg["gap"]) * thin / density
     stop_u.append(sign * gmap.crossings - (gmap.cross_half + 4.0) if len(gmap.crossings)
@@ -188,7 +189,7 @@ def build_kitti_world(rng: np.random.Generator, frames: int, warmup: int = 30,
           u += 10.0
           continue
         parts, length, _ = objects.cyclist(rng)
-        ag.add(objects.BICYCLIST, lane, u, rng.uniform(2.5, 7.0), length, 1.0,
+        ag.add(classes.BICYCLIST, lane, u, rng.uniform(2.5, 7.0), length, 1.0,
                ag.hold(0.1, t_total), "veh", parts, stride=2.0)
         u += rng.uniform(*cfg["bike"]) / density
       stop_u.append(sign * gmap.crossings - (gmap.cross_half + 4.0) if len(gmap.crossings)

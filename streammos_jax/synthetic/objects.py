@@ -13,12 +13,8 @@ import dataclasses
 import numpy as np
 
 from streammos_jax.synthetic import kitti_cast
+from streammos_jax.synthetic.classes import BUS, CAR, OTHER_VEHICLE, TRUCK
 
-CAR, BICYCLE, BUS, MOTORCYCLE, TRUCK, OTHER_VEHICLE = 10, 11, 13, 15, 18, 20
-PERSON, BICYCLIST, MOTORCYCLIST = 30, 31, 32
-MOVING_ID = {CAR: 252, BICYCLIST: 253, PERSON: 254, MOTORCYCLIST: 255, BUS: 257, TRUCK: 258,
-             OTHER_VEHICLE: 259}
-VEHICLES = (CAR, BUS, TRUCK, OTHER_VEHICLE)
 
 
 @dataclasses.dataclass
@@ -31,14 +27,6 @@ class Part:
   scatter: float = 0.0
   drop: float = 0.0
   swing: tuple = (0.0, 0.0, 0.0)
-
-
-def moving_lut() -> np.ndarray:
-  """Static id -> moving id lookup over 0..259 (identity elsewhere)."""
-  lut = np.arange(260)
-  for s, m in MOVING_ID.items():
-    lut[s] = m
-  return lut
 
 
 def paint(rng: np.random.Generator) -> float:

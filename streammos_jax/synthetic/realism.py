@@ -28,16 +28,18 @@ import sys
 
 import numpy as np
 
-from streammos_jax.data import kitti_io
+from streammos_jax.data import kitti_io, label_maps
+from streammos_jax.synthetic import classes as C
 from streammos_jax.synthetic import realism_stats as rs
 
-GROUPS = (("road", (40, 60)), ("parking", (44,)), ("sidewalk", (48,)), ("other-ground", (49,)),
-          ("building", (50,)), ("fence", (51,)), ("other-structure", (52,)),
-          ("vegetation", (70,)), ("trunk", (71,)), ("terrain", (72,)), ("pole", (80,)),
-          ("traffic-sign", (81,)), ("other-object", (99,)),
-          ("vehicles (static)", (10, 13, 18, 20)), ("two-wheelers, persons (static)",
-                                                    (11, 15, 30, 31, 32)),
-          ("moving", tuple(range(251, 260))), ("unlabelled, outlier", (0, 1)))
+GROUPS = (("road", (C.ROAD, C.LANE_MARKING)),
+          *((C.NAMES[c], (c,)) for c in (C.PARKING, C.SIDEWALK, C.OTHER_GROUND, C.BUILDING,
+                                         C.FENCE, C.OTHER_STRUCTURE, C.VEGETATION, C.TRUNK,
+                                         C.TERRAIN, C.POLE, C.SIGN, C.OTHER_OBJECT)),
+          ("vehicles (static)", C.VEHICLES),
+          ("two-wheelers, persons (static)",
+           (C.BICYCLE, C.MOTORCYCLE, C.PERSON, C.BICYCLIST, C.MOTORCYCLIST)),
+          ("moving", label_maps.MOS_MOVING_IDS), ("unlabelled, outlier", (C.UNLABELED, C.OUTLIER)))
 
 
 def list_scans(root: str, max_scans: int) -> list[tuple[str, int, bool]]:

@@ -15,6 +15,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from streammos_jax.data import label_maps
+from streammos_jax.synthetic import classes
+
 RANGE_BINS = np.linspace(0.0, 80.0, 321)          # 0.25 m
 REM_BINS = np.linspace(-0.005, 1.005, 102)        # 0.01 (KITTI remission is quantised so)
 EL_BINS = np.linspace(-26.0, 6.0, 321)            # 0.1 deg
@@ -23,16 +26,8 @@ BEV_BANDS = ((0.0, 10.0), (10.0, 20.0), (20.0, 30.0), (30.0, 40.0), (40.0, 50.0)
 BEV_CELL = 0.5
 KNN = 16
 SHAPE_SAMPLES = 4000
-STATIC_BACKGROUND = (40, 44, 48, 49, 50, 51, 52, 60, 70, 71, 72, 80, 81, 99)
-CLASS_NAMES = {0: "unlabeled", 1: "outlier", 10: "car", 11: "bicycle", 13: "bus",
-               15: "motorcycle", 16: "on-rails", 18: "truck", 20: "other-vehicle", 30: "person",
-               31: "bicyclist", 32: "motorcyclist", 40: "road", 44: "parking", 48: "sidewalk",
-               49: "other-ground", 50: "building", 51: "fence", 52: "other-structure",
-               60: "lane-marking", 70: "vegetation", 71: "trunk", 72: "terrain", 80: "pole",
-               81: "traffic-sign", 99: "other-object", 252: "moving-car",
-               253: "moving-bicyclist", 254: "moving-person", 255: "moving-motorcyclist",
-               256: "moving-on-rails", 257: "moving-bus", 258: "moving-truck",
-               259: "moving-other-vehicle"}
+STATIC_BACKGROUND = label_maps.BACKGROUND_IDS
+CLASS_NAMES = classes.NAMES
 
 
 def rings_from_order(xyz_Nx3: np.ndarray, beams: int = 64) -> np.ndarray:

@@ -20,7 +20,7 @@ from typing import Iterator
 import numpy as np
 
 from streammos_jax.data import kitti_io
-from streammos_jax.synthetic import kitti_sim
+from streammos_jax.synthetic import classes, kitti_sim
 from streammos_jax.synthetic import sensor as sensor_lib
 from streammos_jax.synthetic import world as world_lib
 
@@ -165,11 +165,8 @@ def write_sequence(out: str, seq: str, frames: int, sensor: str, seed: int,
   for t, pts, lab in sweeps:
     kitti_io.write_scan(kitti_io.scan_path(seq_dir, t), pts)
     kitti_io.write_labels(kitti_io.label_path(seq_dir, t), lab)
-    s = lab & 0xFFFF
-    stats["points"] += int(s.size)
-    stats["moving"] += int((s >= 251).sum())
-    stats["vehicle_static"] += int(np.isin(s, (world_lib.CAR, world_lib.TRUCK)).sum())
-    stats["background"] += int((s >= 40).sum() - (s >= 251).sum())
+    for k, n in classes.frame_stats(lab & 0xFFFF).items():
+      stats[k] += n
   tr, p = kitti_calib()
   kitti_io.write_poses(os.path.join(seq_dir, "poses.txt"), kitti_io.lidar_to_camera_poses(rel, tr))
   kitti_io.write_calib(os.path.join(seq_dir, "calib.txt"), tr, p)

@@ -25,14 +25,14 @@ import dataclasses
 
 import numpy as np
 
+from streammos_jax.synthetic.classes import (BICYCLIST, BUILDING, CAR, FENCE, PARKING, PERSON,
+                                             POLE, ROAD, SIDEWALK, SIGN, TERRAIN, TRUCK, TRUNK,
+                                             VEGETATION, moving_id)
+
 DT = 0.1                      # 10 Hz
 MOVING_SPEED = 0.5            # m/s, the moving-label threshold
 SENSOR_HEIGHT = 1.73          # m above ground (KITTI)
 
-ROAD, PARKING, SIDEWALK, BUILDING, FENCE = 40, 44, 48, 50, 51
-VEGETATION, TRUNK, TERRAIN, POLE, SIGN = 70, 71, 72, 80, 81
-CAR, TRUCK, PERSON, BICYCLIST = 10, 18, 30, 31
-MOVING_ID = {CAR: 252, TRUCK: 258, PERSON: 254, BICYCLIST: 253}
 
 LANE = 3.5
 BIKE_EDGE, PARK_EDGE, WALK_EDGE = 8.5, 11.0, 14.0
@@ -40,14 +40,6 @@ CROSS_HALF, CROSS_WALK = 5.5, 8.0        # cross street half width, its sidewalk
 STOP_LINE_MAIN = 9.5                     # main-road stop line, distance before the crossing
 STOP_LINE_CROSS = 15.5                   # cross-street stop line, |d| from the main road axis
 CROSS_LEN = 110.0                        # cross streets extend this far from the main road
-
-
-def moving_id(sem: np.ndarray) -> np.ndarray:
-  """Static semantic id -> moving id (identity for classes that cannot move)."""
-  out = np.asarray(sem).copy()
-  for s, m in MOVING_ID.items():
-    out[sem == s] = m
-  return out
 
 
 # ----------------------------------------------------------------------------- geometry
