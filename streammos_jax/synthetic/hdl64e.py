@@ -38,7 +38,7 @@ import functools
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from streammos_jax.synthetic import kitti_cast
+from streammos_jax.synthetic import primitives, raycast
 
 ELEVATION_DEG = np.array([
     1.93, 1.57, 1.30, 0.87, 0.58, 0.18, -0.09, -0.45, -0.80, -1.20, -1.49, -1.83, -2.21, -2.55,
@@ -169,7 +169,7 @@ def simulate_frame(world, poses: np.ndarray, t: int, sp: KittiSensor,
   dirs_l, _ = directions(sp.columns, phase)
   _, groups = sector_rays(sp.columns, sp.sectors)
   parts = world.static_parts + world.dynamic_parts(t)
-  attrs = kitti_cast.concat(parts)
+  attrs = primitives.concat(parts)
   R = dirs_l.shape[0]
   t_hit = np.full(R, np.inf)
   prim = np.full(R, -1, np.int64)
@@ -186,7 +186,7 @@ def simulate_frame(world, poses: np.ndarray, t: int, sp: KittiSensor,
     # (a BLAS matmul of this thin shape is slow on a busy 2-core machine; broadcast instead)
     dw = dl[:, :1] * rot[:, 0] + dl[:, 1:2] * rot[:, 1] + dl[:, 2:] * rot[:, 2]
     origin = ps[:3, 3] + rot[:, 2] * float(VERT_OFFSET_M[block].mean())
-    h = kitti_cast.cast(origin, dw, parts, world.cast_ground, sp.max_range, rng)
+    h = raycast.cast(origin, dw, parts, world.cast_ground, sp.max_range, rng)
     t_hit[rows], prim[rows], normal[rows], xyz[rows], dirs_w[rows] = (h.t, h.prim, h.normal,
                                                                       h.xyz, dw)
   ref = poses[t]

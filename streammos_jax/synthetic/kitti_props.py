@@ -9,15 +9,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from streammos_jax.synthetic import kitti_cast
 from streammos_jax.synthetic.classes import (BUILDING, FENCE, OTHER_OBJECT, OTHER_STRUCTURE,
                                              POLE, SIDEWALK, SIGN, TRUNK, VEGETATION)
+from streammos_jax.synthetic.primitives import PartBuilder
 
 
 class Props:
   """Adds props to a PartBuilder; positions in road coordinates, heights from the ground."""
 
-  def __init__(self, rng: np.random.Generator, road, ground, builder: kitti_cast.PartBuilder):
+  def __init__(self, rng: np.random.Generator, road, ground, builder: PartBuilder):
     self.rng, self.road, self.ground, self.b = rng, road, ground, builder
     self.inst = 30_000            # instance ids of static things placed as props
 

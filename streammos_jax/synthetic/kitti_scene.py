@@ -16,11 +16,12 @@ import dataclasses
 
 import numpy as np
 
-from streammos_jax.synthetic import kitti_cast, objects, world as world_lib
+from streammos_jax.synthetic import objects, world as world_lib
 from streammos_jax.synthetic.classes import (BICYCLE, OTHER_GROUND, PARKING, ROAD, SIDEWALK,
                                              TERRAIN)
 from streammos_jax.synthetic.kitti_ground import Bands, GroundMap, KittiGround
 from streammos_jax.synthetic.kitti_props import Props
+from streammos_jax.synthetic.primitives import PartBuilder
 
 SCENES = ("residential", "city", "highway")
 SCENE_P = (0.45, 0.35, 0.20)
@@ -42,7 +43,7 @@ class Scene:
   road: world_lib.Road
   ground: KittiGround
   gmap: GroundMap
-  builder: kitti_cast.PartBuilder
+  builder: PartBuilder
   stretches: tuple            # (list[Stretch] for d < 0, list[Stretch] for d > 0)
   lanes: list                 # [(d, sign)] lane centres of the main road; sign +1 drives +x
   lane_width: float
@@ -139,7 +140,7 @@ def build_scene(rng: np.random.Generator, x_lo: float, x_hi: float,
   crossings = np.array(crossings)
   cross_half = rng.uniform(4.0, 6.0)
   sides, stretches, edges, slopes = [], ([], []), [], []
-  b = kitti_cast.PartBuilder()
+  b = PartBuilder()
   prop_jobs = []
   for si, side in enumerate((-1.0, 1.0)):
     rows = []

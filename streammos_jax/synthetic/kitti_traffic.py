@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from streammos_jax.synthetic import classes, kitti_cast, objects
+from streammos_jax.synthetic import classes, objects
 from streammos_jax.synthetic import world as world_lib
 from streammos_jax.synthetic.kitti_scene import Scene
+from streammos_jax.synthetic.primitives import PartBuilder
 
 # Per scene: vehicle spacing (m) per lane, their desired speeds (m/s), ego speeds, pedestrian
 # spacing on walkways (m), cyclist spacing (m).
@@ -27,7 +28,7 @@ class Agents:
   """Collects agents (IDM vehicles or constant-pace pedestrians) before simulation."""
 
   def __init__(self, rng):
-    self.rng, self.rows, self.lanes, self.b = rng, [], [], kitti_cast.PartBuilder()
+    self.rng, self.rows, self.lanes, self.b = rng, [], [], PartBuilder()
     self.inst = 0
 
   def lane(self, lane: world_lib.Lane) -> int:

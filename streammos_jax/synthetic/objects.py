@@ -12,14 +12,14 @@ import dataclasses
 
 import numpy as np
 
-from streammos_jax.synthetic import kitti_cast
 from streammos_jax.synthetic.classes import BUS, CAR, OTHER_VEHICLE, TRUCK
+from streammos_jax.synthetic.primitives import PartBuilder
 
 
 
 @dataclasses.dataclass
 class Part:
-  """One primitive of a thing, local frame; geometry columns as in `kitti_cast.Parts`."""
+  """One primitive of a thing, local frame; geometry columns as in `primitives.Parts`."""
   kind: str
   geom: tuple
   albedo: float
@@ -168,7 +168,7 @@ def bicycle(rng: np.random.Generator) -> tuple[list[Part], float, float]:
   return parts, 1.8, 0.6
 
 
-def place(builder: kitti_cast.PartBuilder, parts: list[Part], sem: int, inst: int, x: float,
+def place(builder: PartBuilder, parts: list[Part], sem: int, inst: int, x: float,
           y: float, z: float, yaw: float, agent: int = -1) -> None:
   """Adds a thing's parts: in world coordinates at (x, y, z, yaw) when static (agent < 0),
   else in the local frame for `kitti_world` to move."""

@@ -20,7 +20,7 @@ from typing import Iterator
 import numpy as np
 
 from streammos_jax.data import kitti_io
-from streammos_jax.synthetic import classes, kitti_sim
+from streammos_jax.synthetic import classes, kitti_sim, raycast
 from streammos_jax.synthetic import sensor as sensor_lib
 from streammos_jax.synthetic import world as world_lib
 
@@ -106,7 +106,8 @@ def simulate_frame(w: world_lib.World, pose: np.ndarray, t: int, sp: sensor_lib.
   origin = pose[:3, 3]
   dyn = w.dynamic_prims(t)
   prims = [w.static[k] for k in ("box", "cyl", "ell")] + [dyn[k] for k in ("box", "cyl", "ell")]
-  t_hit, best, pts = sensor_lib.cast(origin, dirs, prims, w.ground, sp.max_range, rng)
+  h = raycast.cast(origin, dirs, prims, w.ground, sp.max_range, rng, sp.cast_model)
+  t_hit, best, pts = h.t, h.prim, h.xyz
   sem = np.concatenate([p.sem for p in prims])
   inst = np.concatenate([p.inst for p in prims])
   refl = np.concatenate([p.refl for p in prims])

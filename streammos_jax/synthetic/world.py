@@ -28,6 +28,7 @@ import numpy as np
 from streammos_jax.synthetic.classes import (BICYCLIST, BUILDING, CAR, FENCE, PARKING, PERSON,
                                              POLE, ROAD, SIDEWALK, SIGN, TERRAIN, TRUCK, TRUNK,
                                              VEGETATION, moving_id)
+from streammos_jax.synthetic.primitives import PrimBuilder, Prims
 
 DT = 0.1                      # 10 Hz
 MOVING_SPEED = 0.5            # m/s, the moving-label threshold
@@ -99,56 +100,6 @@ class Road:
   def lateral(self, x, y):
     """Approximate signed lateral offset of world points from the centre line."""
     return (y - self.center(x)) * np.cos(self.heading(x))
-
-
-# ----------------------------------------------------------------------------- primitives
-
-@dataclasses.dataclass
-class Prims:
-  """A table of one primitive kind. `p` holds the geometry columns:
-
-  box: cx, cy, cz, hx, hy, hz, yaw; cyl: cx, cy, z0, z1, r; ell: cx, cy, cz, ax, ay, az.
-  Per-primitive attributes: sem (static id), inst (instance id, 0 for stuff), refl (remission),
-  agent (index into the agent table, -1 for static), noisy (ellipsoid crowns).
-  """
-  kind: str
-  p: np.ndarray
-  sem: np.ndarray
-  inst: np.ndarray
-  refl: np.ndarray
-  agent: np.ndarray
-  noisy: np.ndarray
-
-  @staticmethod
-  def empty(kind: str) -> "Prims":
-    n = {"box": 7, "cyl": 5, "ell": 6}[kind]
-    return Prims(kind, np.zeros((0, n)), np.zeros(0, np.int64), np.zeros(0, np.int64),
-                 np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool))
-
-  def __len__(self) -> int:
-    return self.p.shape[0]
-
-
-class _Builder:
-  """Collects primitives row by row, then freezes them into `Prims` tables."""
-
-  def __init__(self):
-    self.rows = {"box": [], "cyl": [], "ell": []}
-
-  def add(self, kind, geom, sem, inst=0, refl=0.3, agent=-1, noisy=False):
-    self.rows[kind].append((list(geom), sem, inst, refl, agent, noisy))
-
-  def build(self) -> dict[str, Prims]:
-    out = {}
-    for kind, rows in self.rows.items():
-      if not rows:
-        out[kind] = Prims.empty(kind)
-        continue
-      g, s, i, r, a, n = zip(*rows)
-      out[kind] = Prims(kind, np.array(g, np.float64), np.array(s, np.int64),
-                        np.array(i, np.int64), np.array(r, np.float64),
-                        np.array(a, np.int64), np.array(n, bool))
-    return out
 
 
 def vehicle_shape(rng: np.random.Generator, kind: int) -> list[tuple]:
@@ -352,7 +303,7 @@ def build_world(rng: np.random.Generator, frames: int, warmup: int = 30,
   crossings = np.array(crossings)
   near_cross = lambda xx, m: len(crossings) and np.min(np.abs(crossings - xx)) < m
 
-  sb = _Builder()
+  sb = PrimBuilder()
   inst = [0]
 
   def new_inst():
@@ -453,7 +404,7 @@ def build_world(rng: np.random.Generator, frames: int, warmup: int = 30,
   static = sb.build()
 
   # ---- traffic
-  ab = _Builder()
+  ab = PrimBuilder()
   a_sem, a_lane, a_u, a_len, a_v0, a_amax, a_hold, a_inst, a_kind = [], [], [], [], [], [], [], [], []
   lanes: list[Lane] = []
 

@@ -1,17 +1,12 @@
-"""Ray casting for the `kitti` preset: primitives with materials, hits with surface normals.
+"""The simulator's ray caster: nearest hits of rays from one origin on primitive tables and a
+ground height field, for every preset (`cast`).
 
-Same primitives as `sensor.py` (yaw boxes, vertical cylinders, axis-aligned ellipsoids, the
-ground height field) and the same azimuth-binned candidate search (`sensor._pairs`), plus
-per-primitive material attributes that the HDL-64E model needs:
-
-- `porosity`: probability that a ray passes through (vegetation, fences, car windows); the ray
-  then hits whatever lies behind.
-- `scatter`: mean extra depth (m, exponential) of a hit inside a porous volume (leaves).
-- `drop`: probability that a hit returns nothing (glass, absorbing surfaces).
-- `albedo`: the material's reflectivity (the remission model lives in `hdl64e.py`).
-- `agent`, `swing` (agents only): owner and gait offsets (`objects.py`).
-
-The old presets keep using `sensor.cast`; nothing here changes their output.
+Primitives (`primitives.py`): yaw-oriented boxes, vertical cylinders, axis-aligned ellipsoids;
+the ground is any object with height(x, y) and height_grad(x, y). Every ray's nearest hit wins,
+so objects occlude each other. For speed, rays are binned by azimuth and each primitive is
+tested only against the rays of the azimuth bins and elevations its angular extent covers (and
+only when it is within range). A `CastModel` holds the choices a sensor fixes: the presets
+differ in them, and each preset's output bits depend on its choice.
 """
 from __future__ import annotations
 
@@ -19,71 +14,60 @@ import dataclasses
 
 import numpy as np
 
-from streammos_jax.synthetic import sensor as sensor_lib
 
-NCOLS = {"box": 7, "cyl": 5, "ell": 6}
+# ----------------------------------------------------------------------------- intersections
 
-
-@dataclasses.dataclass
-class Parts:
-  """A table of one primitive kind (geometry columns as in `world.Prims`) with materials.
-
-  swing [n, 3]: gait amplitude along the agent's heading (m), vertical amplitude (m) and phase
-  (rad); zero for rigid parts."""
-  kind: str
-  p: np.ndarray
-  sem: np.ndarray
-  inst: np.ndarray
-  albedo: np.ndarray
-  porosity: np.ndarray
-  scatter: np.ndarray
-  drop: np.ndarray
-  agent: np.ndarray
-  swing: np.ndarray
-
-  def __len__(self) -> int:
-    return self.p.shape[0]
-
-  def replace(self, **kw) -> "Parts":
-    return dataclasses.replace(self, **kw)
+def hit_box(o, d, p):
+  """Ray/yaw-box distances for pairs; o [3], d [n,3], p [n,7] -> t (inf = miss)."""
+  c, s = np.cos(p[:, 6]), np.sin(p[:, 6])
+  rx, ry, rz = o[0] - p[:, 0], o[1] - p[:, 1], o[2] - p[:, 2]
+  ox, oy = c * rx + s * ry, -s * rx + c * ry
+  dx, dy = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+  tn = np.full(len(p), -np.inf)
+  tf = np.full(len(p), np.inf)
+  for oo, dd, h in ((ox, dx, p[:, 3]), (oy, dy, p[:, 4]), (rz, d[:, 2], p[:, 5])):
+    inv = 1.0 / np.where(np.abs(dd) < 1e-12, 1e-12, dd)
+    t1, t2 = (-h - oo) * inv, (h - oo) * inv
+    tn = np.maximum(tn, np.minimum(t1, t2))
+    tf = np.minimum(tf, np.maximum(t1, t2))
+  return np.where((tf >= tn) & (tn > 0), tn, np.inf)
 
 
-_FIELDS = ("sem", "inst", "albedo", "porosity", "scatter", "drop", "agent")
-_DTYPES = (np.int64, np.int64, np.float64, np.float64, np.float64, np.float64, np.int64)
+def hit_cyl(o, d, p):
+  """Ray/vertical-cylinder (side surface) distances; p [n,5] = cx, cy, z0, z1, r."""
+  ox, oy = o[0] - p[:, 0], o[1] - p[:, 1]
+  a = d[:, 0] ** 2 + d[:, 1] ** 2
+  b = 2 * (ox * d[:, 0] + oy * d[:, 1])
+  c = ox ** 2 + oy ** 2 - p[:, 4] ** 2
+  disc = b * b - 4 * a * c
+  t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * np.maximum(a, 1e-12))
+  z = o[2] + t * d[:, 2]
+  ok = (disc > 0) & (c > 0) & (t > 0) & (z >= p[:, 2]) & (z <= p[:, 3])
+  return np.where(ok, t, np.inf)
 
 
-class PartBuilder:
-  """Collects primitives row by row; `build()` freezes them into one `Parts` per kind."""
-
-  def __init__(self):
-    self.rows = {k: [] for k in NCOLS}
-
-  def add(self, kind: str, geom, sem: int, inst: int = 0, albedo: float = 0.3,
-          porosity: float = 0.0, scatter: float = 0.0, drop: float = 0.0, agent: int = -1,
-          swing=(0.0, 0.0, 0.0)) -> None:
-    assert len(geom) == NCOLS[kind], (kind, geom)
-    self.rows[kind].append((tuple(float(g) for g in geom), sem, inst, albedo, porosity,
-                            scatter, drop, agent, tuple(swing)))
-
-  def __len__(self) -> int:
-    return sum(len(r) for r in self.rows.values())
-
-  def build(self) -> dict[str, Parts]:
-    out = {}
-    for kind, rows in self.rows.items():
-      n = len(rows)
-      cols = list(zip(*rows)) if rows else [()] * 9
-      geom = np.array(cols[0], np.float64).reshape(n, NCOLS[kind])
-      attrs = {f: np.array(cols[i + 1], dt).reshape(n) for i, (f, dt) in
-               enumerate(zip(_FIELDS, _DTYPES))}
-      swing = np.array(cols[8], np.float64).reshape(n, 3)
-      out[kind] = Parts(kind, geom, swing=swing, **attrs)
-    return out
+def hit_ell(o, d, p):
+  """Ray/axis-aligned-ellipsoid distances; p [n,6] = cx, cy, cz, ax, ay, az."""
+  oo = (o[None, :] - p[:, :3]) / p[:, 3:6]
+  dd = d / p[:, 3:6]
+  a = (dd * dd).sum(1)
+  b = 2 * (oo * dd).sum(1)
+  c = (oo * oo).sum(1) - 1.0
+  disc = b * b - 4 * a * c
+  t = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
+  return np.where((disc > 0) & (c > 0) & (t > 0), t, np.inf)
 
 
-def concat(parts: list[Parts]) -> dict[str, np.ndarray]:
-  """Per-primitive attributes of a list of tables, concatenated in list order."""
-  return {f: np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS}
+HIT = {"box": hit_box, "cyl": hit_cyl, "ell": hit_ell}
+
+
+def bound(kind: str, p: np.ndarray):
+  """Bounding vertical cylinder: centre xy, radius, z range."""
+  if kind == "box":
+    return p[:, :2], np.hypot(p[:, 3], p[:, 4]), p[:, 2] - p[:, 5], p[:, 2] + p[:, 5]
+  if kind == "cyl":
+    return p[:, :2], p[:, 4], p[:, 2], p[:, 3]
+  return p[:, :2], np.maximum(p[:, 3], p[:, 4]), p[:, 2] - p[:, 5], p[:, 2] + p[:, 5]
 
 
 # ----------------------------------------------------------------------------- normals
@@ -116,12 +100,14 @@ _NORMAL = {"box": _normal_box, "cyl": _normal_cyl, "ell": _normal_ell}
 
 # ----------------------------------------------------------------------------- candidates
 
-def _extent(origin, part: Parts):
-  """Azimuth interval (centre, half width; half >= pi: all) and elevation interval of a
-  primitive seen from `origin`, and its nearest xy distance (for the range cut)."""
+def _extent(origin: np.ndarray, part, exact_boxes: bool):
+  """Azimuth interval (centre, half width; half >= pi: all) and elevation interval of each
+  primitive of a table seen from `origin`, and its nearest xy distance (for the range cut).
+  Boxes by their footprint's corners when exact_boxes, else (like cylinders and ellipsoids) by
+  their bounding vertical cylinder."""
   o = origin
   p = part.p
-  if part.kind == "box":
+  if part.kind == "box" and exact_boxes:
     c, s = np.cos(p[:, 6]), np.sin(p[:, 6])
     sx = np.array([1.0, 1.0, -1.0, -1.0])[None, :] * p[:, 3:4]
     sy = np.array([1.0, -1.0, -1.0, 1.0])[None, :] * p[:, 4:5]
@@ -139,7 +125,7 @@ def _extent(origin, part: Parts):
     inside = near < 0.3
     z_lo, z_hi = p[:, 2] - p[:, 5], p[:, 2] + p[:, 5]
   else:
-    cxy, rad, z_lo, z_hi = sensor_lib._bound(part.kind, p)
+    cxy, rad, z_lo, z_hi = bound(part.kind, p)
     dist = np.hypot(cxy[:, 0] - o[0], cxy[:, 1] - o[1])
     near, far = np.maximum(dist - rad, 0.0), dist + rad
     inside = dist <= rad + 0.3
@@ -153,11 +139,13 @@ def _extent(origin, part: Parts):
   return center, half, el_lo, el_hi, near
 
 
-def candidate_pairs(origin, dirs, parts: list[Parts], max_range: float, n_bins: int = 360):
-  """(ray, primitive) pairs to test: rays whose azimuth bin and elevation fall in a
-  primitive's angular extent. Primitives are numbered over the concatenated list; pairs come
+def candidate_pairs(origin: np.ndarray, dirs: np.ndarray, parts: list, max_range: float,
+                    n_bins: int = 360, exact_boxes: bool = True
+                    ) -> tuple[np.ndarray, np.ndarray]:
+  """(ray, primitive) pairs to test: rays whose azimuth bin (of n_bins) and elevation fall in a
+  primitive's angular extent. Primitives are numbered over the concatenated tables; pairs come
   out grouped by primitive in increasing order."""
-  ext = [_extent(origin, pr) for pr in parts]
+  ext = [_extent(origin, pr, exact_boxes) for pr in parts]
   center, half, el_lo, el_hi, near = (np.concatenate([e[i] for e in ext]) for i in range(5))
   az = np.arctan2(dirs[:, 1], dirs[:, 0])
   el = np.arcsin(np.clip(dirs[:, 2], -1.0, 1.0))
@@ -188,24 +176,33 @@ def candidate_pairs(origin, dirs, parts: list[Parts], max_range: float, n_bins: 
   return ray, keep[prim2]
 
 
-# ----------------------------------------------------------------------------- casting
+# ----------------------------------------------------------------------------- ground
 
-@dataclasses.dataclass
-class Hits:
-  """Per-ray result: t [R] (inf: no return), prim [R] (index into the concatenated parts,
-  -1 ground or none), ground [R] bool, normal [R, 3] (unit, world frame), xyz [R, 3] world."""
-  t: np.ndarray
-  prim: np.ndarray
-  ground: np.ndarray
-  normal: np.ndarray
-  xyz: np.ndarray
+def hit_ground_fixed(o: np.ndarray, d: np.ndarray, ground, max_range: float,
+                     iters: int = 4) -> np.ndarray:
+  """Ray/height-field distances by `iters` Newton steps on every ray from the flat-ground
+  guess; a ray hits where the last step lands within 1 mm of the surface."""
+  h0 = ground.height(o[0], o[1])
+  dz = d[:, 2]
+  t = np.where(dz < -1e-3, (o[2] - h0) / np.maximum(-dz, 1e-3), max_range)
+  t = np.minimum(t, 2 * max_range)
+  for _ in range(iters):
+    x, y = o[0] + t * d[:, 0], o[1] + t * d[:, 1]
+    h, gx, gy = ground.height_grad(x, y)
+    f = o[2] + t * dz - h
+    fp = dz - gx * d[:, 0] - gy * d[:, 1]
+    t = t - f / np.where(np.abs(fp) < 1e-4, -1e-4, fp)
+    t = np.clip(t, 0.0, 2 * max_range)
+  x, y = o[0] + t * d[:, 0], o[1] + t * d[:, 1]
+  f = o[2] + t * dz - ground.height(x, y)
+  return np.where((np.abs(f) < 1e-3) & (t > 0), t, np.inf)
 
 
 def hit_ground(o: np.ndarray, d: np.ndarray, ground, max_range: float, iters: int = 8,
                tol: float = 1e-3) -> np.ndarray:
   """Ray/height-field distances by Newton's method from the flat-ground guess, iterating only
-  the rays that have not converged; rays that climb faster than the terrain within range
-  can rise are skipped."""
+  the rays that have not converged (a ray hits at its first iterate within tol); rays that
+  climb faster than the terrain within range can rise are skipped."""
   R = d.shape[0]
   t_out = np.full(R, np.inf)
   ring = np.linspace(-np.pi, np.pi, 48, endpoint=False)
@@ -235,17 +232,49 @@ def hit_ground(o: np.ndarray, d: np.ndarray, ground, max_range: float, iters: in
   return np.where(t_out <= max_range * 1.01, t_out, np.inf)
 
 
-def cast(origin: np.ndarray, dirs: np.ndarray, parts: list[Parts], ground, max_range: float,
-         rng: np.random.Generator) -> Hits:
-  """Nearest hit per ray from one origin; porous primitives let rays through or scatter
-  them in depth, `drop` loses the return of the nearest hit."""
+# ----------------------------------------------------------------------------- casting
+
+@dataclasses.dataclass
+class Hits:
+  """Per-ray result: t [R] (inf: no return), prim [R] (index into the concatenated parts,
+  -1 ground or none), ground [R] bool, normal [R, 3] (unit, world frame), xyz [R, 3] world."""
+  t: np.ndarray
+  prim: np.ndarray
+  ground: np.ndarray
+  normal: np.ndarray
+  xyz: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class CastModel:
+  """The caster's choices that a sensor fixes (each preset's output bits depend on them):
+  candidate search (azimuth bins, exact box footprints or bounding circles), ground solver
+  (adaptive Newton or a fixed number of steps on every ray), whether tables' `drop` loses
+  returns, whether hits get surface normals."""
+  n_bins: int = 360
+  exact_boxes: bool = True
+  adaptive_ground: bool = True
+  ground_iters: int = 8
+  drop: bool = True
+  normals: bool = True
+
+
+def cast(origin: np.ndarray, dirs: np.ndarray, parts: list, ground, max_range: float,
+         rng: np.random.Generator, model: CastModel = CastModel()) -> Hits:
+  """Nearest hit per ray from one origin among the ground height field and the primitive
+  tables (`primitives.Prims` or `Parts`); each table's `perturb` lets rays through or scatters
+  them in depth, `drop` (model.drop) loses the return of the nearest hit."""
   R = dirs.shape[0]
-  t_ground = hit_ground(origin, dirs, ground, max_range)
+  if model.adaptive_ground:
+    t_ground = hit_ground(origin, dirs, ground, max_range, model.ground_iters)
+  else:
+    t_ground = hit_ground_fixed(origin, dirs, ground, max_range, model.ground_iters)
   parts = [p for p in parts if len(p)]
   t_obj = np.full(R, np.inf)
   obj_best = np.full(R, -1, np.int64)
   if parts:
-    ray_all, k_all = candidate_pairs(origin, dirs, parts, max_range)
+    ray_all, k_all = candidate_pairs(origin, dirs, parts, max_range, model.n_bins,
+                                     model.exact_boxes)
     sizes = np.array([len(pr) for pr in parts])
     starts = np.concatenate([[0], np.cumsum(sizes)])
     cuts = np.searchsorted(k_all, starts)
@@ -254,12 +283,7 @@ def cast(origin: np.ndarray, dirs: np.ndarray, parts: list[Parts], ground, max_r
       ray, k = ray_all[cuts[i]:cuts[i + 1]], k_all[cuts[i]:cuts[i + 1]] - starts[i]
       if not ray.size:
         continue
-      t = sensor_lib._HIT[pr.kind](origin, dirs[ray], pr.p[k])
-      por, sca = pr.porosity[k], pr.scatter[k]
-      if (por > 0).any():
-        t = np.where(rng.random(t.size) < por, np.inf, t)
-      if (sca > 0).any():
-        t = t + rng.exponential(1.0, t.size) * sca
+      t = pr.perturb(k, HIT[pr.kind](origin, dirs[ray], pr.p[k]), rng)
       hit = np.isfinite(t)
       rays.append(ray[hit]), ts.append(t[hit]), ids.append(k[hit] + starts[i])
     if rays:
@@ -270,7 +294,7 @@ def cast(origin: np.ndarray, dirs: np.ndarray, parts: list[Parts], ground, max_r
   closer = t_obj < t_ground
   t_best = np.where(closer, t_obj, t_ground)
   prim = np.where(closer, obj_best, -1)
-  if parts:
+  if parts and model.drop:
     drop = np.concatenate([pr.drop for pr in parts])
     lost = (prim >= 0) & (rng.random(R) < drop[np.maximum(prim, 0)])
     t_best = np.where(lost, np.inf, t_best)
@@ -280,11 +304,11 @@ def cast(origin: np.ndarray, dirs: np.ndarray, parts: list[Parts], ground, max_r
   xyz = origin[None, :] + dirs * np.where(ok, t_best, 0.0)[:, None]
   normal = np.zeros((R, 3))
   is_ground = ok & (prim < 0)
-  if is_ground.any():
+  if model.normals and is_ground.any():
     _, gx, gy = ground.height_grad(xyz[is_ground, 0], xyz[is_ground, 1])
     n = np.stack([-gx, -gy, np.ones_like(gx)], 1)
     normal[is_ground] = n / np.linalg.norm(n, axis=1, keepdims=True)
-  if parts:
+  if model.normals and parts:
     for i, pr in enumerate(parts):
       sel = np.where((prim >= starts[i]) & (prim < starts[i + 1]))[0]
       if sel.size:
