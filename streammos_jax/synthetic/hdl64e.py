@@ -32,13 +32,14 @@ at most 0.7).
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from streammos_jax.synthetic import primitives, raycast
+from streammos_jax.synthetic import sensor as sensor_lib
+from streammos_jax.synthetic.sensor import SensorSpec
 
 ELEVATION_DEG = np.array([
     1.93, 1.57, 1.30, 0.87, 0.58, 0.18, -0.09, -0.45, -0.80, -1.20, -1.49, -1.83, -2.21, -2.55,
@@ -57,23 +58,7 @@ SELF_OCCLUSION = ((52, 155.0, 180.0), (52, -180.0, -155.0), (55, 146.0, 155.0),
                   (63, 19.0, 30.0))
 
 
-@dataclasses.dataclass(frozen=True)
-class KittiSensor:
-  """HDL-64E model parameters (see the module docstring)."""
-  name: str = "kitti"
-  beams: int = 64
-  columns: int = 2172                # firings per turn (not the range image's width)
-  max_range: float = 80.0
-  min_range: float = 1.2             # xy distance; the real scans have none nearer (1.22 m)
-  range_noise: float = 0.015         # m, Gaussian, plus 0.0004 m per m of range
-  base_drop: float = 0.01            # returns lost at random
-  p50: float = 0.0012                # detection: half the returns of this power are lost
-  rem_range: float = 48.0            # remission fall-off range (m) at normal incidence
-  rem_floor: float = 0.02            # subtracted before clipping: weak returns read 0
-  zero_rate: float = 0.03            # returns that read 0 whatever the surface (KITTI: 3-6 %)
-  sectors: int = 8                   # motion compensation: one cast pose per 45 deg of sweep
-  fov_up_deg: float = 3.0            # range-image field of view for configs
-  fov_down_deg: float = -25.0
+KittiSensor = sensor_lib.kitti_sensor       # the HDL-64E's SensorSpec (old name)
 
 
 @functools.lru_cache(maxsize=4)
@@ -104,7 +89,7 @@ def directions(columns: int, phase: float) -> tuple[np.ndarray, np.ndarray]:
   return d.reshape(-1, 3), blocked.reshape(-1)
 
 
-def remission(albedo: np.ndarray, cos_inc: np.ndarray, r: np.ndarray, sp: KittiSensor,
+def remission(albedo: np.ndarray, cos_inc: np.ndarray, r: np.ndarray, sp: SensorSpec,
               rng: np.random.Generator) -> np.ndarray:
   """Measured remission: falls off with range, faster at grazing incidence; floor and 0.01
   quantisation make far, dark and grazing returns read 0."""
@@ -115,7 +100,7 @@ def remission(albedo: np.ndarray, cos_inc: np.ndarray, r: np.ndarray, sp: KittiS
   return np.round(np.clip(rem, 0.0, 1.0), 2)
 
 
-def detected(albedo: np.ndarray, cos_inc: np.ndarray, r: np.ndarray, sp: KittiSensor,
+def detected(albedo: np.ndarray, cos_inc: np.ndarray, r: np.ndarray, sp: SensorSpec,
              rng: np.random.Generator, base_drop: float) -> np.ndarray:
   """Whether each return is detected: received power ~ albedo cos / r^2."""
   power = albedo * np.maximum(cos_inc, 0.03) / np.maximum(r / 10.0, 0.1) ** 2
@@ -156,7 +141,7 @@ def sweep_pose(poses: np.ndarray, t: int, f: float) -> np.ndarray:
   return out
 
 
-def simulate_frame(world, poses: np.ndarray, t: int, sp: KittiSensor,
+def simulate_frame(world, poses: np.ndarray, t: int, sp: SensorSpec,
                    rng: np.random.Generator, base_drop: float | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
   """One sweep of frame t (poses [T, 4, 4]: LiDAR -> world at the frames' mid-sweep times):
@@ -164,7 +149,7 @@ def simulate_frame(world, poses: np.ndarray, t: int, sp: KittiSensor,
 
   Motion compensated like KITTI's scans: each azimuth sector is cast from the pose at its firing
   time and its points are expressed in the frame's pose (things stand still within a sweep)."""
-  base_drop = sp.base_drop if base_drop is None else base_drop
+  base_drop = sp.dropout if base_drop is None else base_drop
   phase = rng.uniform(-0.25, 0.25) * 2 * np.pi / (5.5 * sp.columns / 6)
   dirs_l, _ = directions(sp.columns, phase)
   _, groups = sector_rays(sp.columns, sp.sectors)
@@ -186,7 +171,7 @@ def simulate_frame(world, poses: np.ndarray, t: int, sp: KittiSensor,
     # (a BLAS matmul of this thin shape is slow on a busy 2-core machine; broadcast instead)
     dw = dl[:, :1] * rot[:, 0] + dl[:, 1:2] * rot[:, 1] + dl[:, 2:] * rot[:, 2]
     origin = ps[:3, 3] + rot[:, 2] * float(VERT_OFFSET_M[block].mean())
-    h = raycast.cast(origin, dw, parts, world.cast_ground, sp.max_range, rng)
+    h = raycast.cast(origin, dw, parts, world.cast_ground, sp.max_range, rng, sp.cast)
     t_hit[rows], prim[rows], normal[rows], xyz[rows], dirs_w[rows] = (h.t, h.prim, h.normal,
                                                                       h.xyz, dw)
   ref = poses[t]

@@ -16,8 +16,9 @@ import numpy as np
 
 from streammos_jax.data import kitti_io
 from streammos_jax.synthetic import classes, hdl64e, kitti_world
+from streammos_jax.synthetic import sensor as sensor_lib
 
-SENSOR = hdl64e.KittiSensor()
+SENSOR = sensor_lib.SENSORS["kitti"]
 SCENE_OF = {"11": "residential", "12": "city", "13": "highway", "14": "residential",
             "15": "city", "16": "residential", "17": "city", "18": "highway",
             "19": "residential", "20": "city", "21": "residential"}
@@ -43,7 +44,7 @@ def sequence_frames(seq: str, frames: int, seed: int, pose_noise: float = 0.0,
   """Simulates one sequence for both the writer and `source.simulated_frames`: returns (LiDAR
   poses [frames, 4, 4] relative to frame 0 as written, jitter and drift included; a lazy iterator
   of (t, points [N, 4] float32, labels [N] uint32); the world). Arguments as in write_sequence."""
-  sp = SENSOR if columns is None else hdl64e.KittiSensor(columns=columns)
+  sp = SENSOR if columns is None else sensor_lib.kitti_sensor(columns)
   seq_i = int(seq)
   rng = np.random.default_rng([seed, seq_i, 0, 64])
   w = kitti_world.build_kitti_world(rng, frames, density=density, scene_kind=SCENE_OF.get(seq),

@@ -98,7 +98,7 @@ def _drift(rng: np.random.Generator, n: int, sigma: float) -> np.ndarray:
   return out
 
 
-def simulate_frame(w: world_lib.World, pose: np.ndarray, t: int, sp: sensor_lib.SensorPreset,
+def simulate_frame(w: world_lib.World, pose: np.ndarray, t: int, sp: sensor_lib.SensorSpec,
                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
   """Casts one sweep at LiDAR pose `pose` (4x4 LiDAR->world): points [N,4], labels [N]."""
   dirs_l = sensor_lib.ray_directions(sp, t)
@@ -106,7 +106,7 @@ def simulate_frame(w: world_lib.World, pose: np.ndarray, t: int, sp: sensor_lib.
   origin = pose[:3, 3]
   dyn = w.dynamic_prims(t)
   prims = [w.static[k] for k in ("box", "cyl", "ell")] + [dyn[k] for k in ("box", "cyl", "ell")]
-  h = raycast.cast(origin, dirs, prims, w.ground, sp.max_range, rng, sp.cast_model)
+  h = raycast.cast(origin, dirs, prims, w.ground, sp.max_range, rng, sp.cast)
   t_hit, best, pts = h.t, h.prim, h.xyz
   sem = np.concatenate([p.sem for p in prims])
   inst = np.concatenate([p.inst for p in prims])
@@ -221,9 +221,7 @@ def generate(out: str, preset: str = "small", seed: int = 0, frames: int | None 
         if verbose:
           print(f"sequence {s}: {jobs[s]} frames", flush=True)
   summary = {
-      "preset": preset, "sensor": dataclasses.asdict(sensor_lib.PRESETS[ds.sensor]
-                                                     if ds.sensor in sensor_lib.PRESETS
-                                                     else kitti_sim.SENSOR),
+      "preset": preset, "sensor": sensor_lib.SENSORS[ds.sensor].summary(),
       "seed": seed, "pose_noise": pose_noise,
       "splits": {sp: sorted(s for s, (x, _) in seqs.items() if x == sp)
                  for sp in ("train", "val", "test")},
