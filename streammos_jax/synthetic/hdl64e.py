@@ -153,7 +153,7 @@ def simulate_frame(world, poses: np.ndarray, t: int, sp: SensorSpec,
   phase = rng.uniform(-0.25, 0.25) * 2 * np.pi / (5.5 * sp.columns / 6)
   dirs_l, _ = directions(sp.columns, phase)
   _, groups = sector_rays(sp.columns, sp.sectors)
-  parts = world.static_parts + world.dynamic_parts(t)
+  parts = world.tables(t)
   attrs = primitives.concat(parts)
   R = dirs_l.shape[0]
   t_hit = np.full(R, np.inf)

@@ -9,13 +9,11 @@ added to the written poses only, like the error of SuMa poses.
 """
 from __future__ import annotations
 
-import os
 from typing import Iterator
 
 import numpy as np
 
-from streammos_jax.data import kitti_io
-from streammos_jax.synthetic import classes, hdl64e, kitti_world
+from streammos_jax.synthetic import hdl64e, kitti_world, scene
 from streammos_jax.synthetic import sensor as sensor_lib
 
 SENSOR = sensor_lib.SENSORS["kitti"]
@@ -72,20 +70,4 @@ def write_sequence(out: str, seq: str, frames: int, seed: int, pose_noise: float
   `columns` reduces the azimuth resolution (tests); `drift(rng, n, sigma)` and `calib()` come
   from `simulate` (pose drift and the KITTI-like Tr)."""
   rel, sweeps, w = sequence_frames(seq, frames, seed, pose_noise, density, columns, drift)
-  seq_dir = os.path.join(out, "sequences", seq)
-  stats = {"points": 0, "moving": 0, "vehicle_static": 0, "background": 0,
-           "scene": w.scene.kind}
-  for t, pts, lab in sweeps:
-    kitti_io.write_scan(kitti_io.scan_path(seq_dir, t), pts)
-    kitti_io.write_labels(kitti_io.label_path(seq_dir, t), lab)
-    for k, n in classes.frame_stats(lab & 0xFFFF).items():
-      stats[k] += n
-  tr, p = calib()
-  kitti_io.write_poses(os.path.join(seq_dir, "poses.txt"), kitti_io.lidar_to_camera_poses(rel, tr))
-  kitti_io.write_calib(os.path.join(seq_dir, "calib.txt"), tr, p)
-  kitti_io.write_times(os.path.join(seq_dir, "times.txt"), np.arange(frames) * kitti_world.DT)
-  stats["frames"] = frames
-  stats["ego_speed_max"] = float(w.ego_speed.max())
-  stats["ego_speed_min"] = float(w.ego_speed.min())
-  stats["mount_height"] = float(w.mount[0])
-  return stats
+  return scene.write_frames(out, seq, rel, sweeps, w, calib())

@@ -62,6 +62,13 @@ class KittiWorld:
   def part_roughness(self, sem):
     return _ROUGH[np.clip(sem, 0, 259)]
 
+  def tables(self, t: int) -> list:
+    """Static then frame-t agent tables (`scene.SceneModel`)."""
+    return self.static_parts + self.dynamic_parts(t)
+
+  def summary_fields(self) -> tuple[dict, dict]:
+    return {"scene": self.scene.kind}, {"mount_height": float(self.mount[0])}
+
   def dynamic_parts(self, t: int) -> list:
     """Agent parts placed at frame t (gait applied), moving ids where the agent moves."""
     tr = self.track

@@ -20,7 +20,7 @@ from typing import Iterator
 import numpy as np
 
 from streammos_jax.data import kitti_io
-from streammos_jax.synthetic import classes, kitti_sim, raycast
+from streammos_jax.synthetic import kitti_sim, raycast, scene
 from streammos_jax.synthetic import sensor as sensor_lib
 from streammos_jax.synthetic import world as world_lib
 
@@ -104,9 +104,8 @@ def simulate_frame(w: world_lib.World, pose: np.ndarray, t: int, sp: sensor_lib.
   dirs_l = sensor_lib.ray_directions(sp, t)
   dirs = dirs_l @ pose[:3, :3].T
   origin = pose[:3, 3]
-  dyn = w.dynamic_prims(t)
-  prims = [w.static[k] for k in ("box", "cyl", "ell")] + [dyn[k] for k in ("box", "cyl", "ell")]
-  h = raycast.cast(origin, dirs, prims, w.ground, sp.max_range, rng, sp.cast)
+  prims = w.tables(t)
+  h = raycast.cast(origin, dirs, prims, w.cast_ground, sp.max_range, rng, sp.cast)
   t_hit, best, pts = h.t, h.prim, h.xyz
   sem = np.concatenate([p.sem for p in prims])
   inst = np.concatenate([p.inst for p in prims])
@@ -161,21 +160,7 @@ def write_sequence(out: str, seq: str, frames: int, sensor: str, seed: int,
     return kitti_sim.write_sequence(out, seq, frames, seed, pose_noise, density, drift=_drift,
                                     calib=kitti_calib)
   rel, sweeps, w = sequence_frames(seq, frames, sensor, seed, pose_noise, density)
-  seq_dir = os.path.join(out, "sequences", seq)
-  stats = {"points": 0, "moving": 0, "vehicle_static": 0, "background": 0}
-  for t, pts, lab in sweeps:
-    kitti_io.write_scan(kitti_io.scan_path(seq_dir, t), pts)
-    kitti_io.write_labels(kitti_io.label_path(seq_dir, t), lab)
-    for k, n in classes.frame_stats(lab & 0xFFFF).items():
-      stats[k] += n
-  tr, p = kitti_calib()
-  kitti_io.write_poses(os.path.join(seq_dir, "poses.txt"), kitti_io.lidar_to_camera_poses(rel, tr))
-  kitti_io.write_calib(os.path.join(seq_dir, "calib.txt"), tr, p)
-  kitti_io.write_times(os.path.join(seq_dir, "times.txt"), np.arange(frames) * world_lib.DT)
-  stats["frames"] = frames
-  stats["ego_speed_max"] = float(w.ego_speed.max())
-  stats["ego_speed_min"] = float(w.ego_speed.min())
-  return stats
+  return scene.write_frames(out, seq, rel, sweeps, w, kitti_calib())
 
 
 def preset_jobs(preset: str, frames: int | None = None, sequences: list[str] | None = None

@@ -29,8 +29,8 @@ from streammos_jax.synthetic.classes import (BICYCLIST, BUILDING, CAR, FENCE, PA
                                              POLE, ROAD, SIDEWALK, SIGN, TERRAIN, TRUCK, TRUNK,
                                              VEGETATION, moving_id)
 from streammos_jax.synthetic.primitives import PrimBuilder, Prims
+from streammos_jax.synthetic.scene import DT
 
-DT = 0.1                      # 10 Hz
 MOVING_SPEED = 0.5            # m/s, the moving-label threshold
 SENSOR_HEIGHT = 1.73          # m above ground (KITTI)
 
@@ -175,6 +175,19 @@ class World:
     mark |= np.abs(ad - BIKE_EDGE) < 0.08
     refl = np.where(mark & (ad < BIKE_EDGE + 0.2) & ~cross_road, 0.6, refl)
     return sem, refl
+
+  def tables(self, t: int) -> list[Prims]:
+    """Static then frame-t agent tables, box, cyl, ell each (`scene.SceneModel`)."""
+    dyn = self.dynamic_prims(t)
+    kinds = ("box", "cyl", "ell")
+    return [self.static[k] for k in kinds] + [dyn[k] for k in kinds]
+
+  @property
+  def cast_ground(self) -> Ground:
+    return self.ground
+
+  def summary_fields(self) -> tuple[dict, dict]:
+    return {}, {}
 
   def dynamic_prims(self, t: int) -> dict[str, Prims]:
     """Agent primitives placed at frame t, with moving ids where the agent moves."""
