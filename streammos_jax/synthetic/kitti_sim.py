@@ -9,15 +9,14 @@ added to the written poses only, like the error of SuMa poses.
 """
 from __future__ import annotations
 
-import os
 from typing import Iterator
 
 import numpy as np
 
-from streammos_jax.data import kitti_io
-from streammos_jax.synthetic import hdl64e, kitti_world
+from streammos_jax.synthetic import hdl64e, kitti_world, scene
+from streammos_jax.synthetic import sensor as sensor_lib
 
-SENSOR = hdl64e.KittiSensor()
+SENSOR = sensor_lib.SENSORS["kitti"]
 SCENE_OF = {"11": "residential", "12": "city", "13": "highway", "14": "residential",
             "15": "city", "16": "residential", "17": "city", "18": "highway",
             "19": "residential", "20": "city", "21": "residential"}
@@ -43,7 +42,7 @@ def sequence_frames(seq: str, frames: int, seed: int, pose_noise: float = 0.0,
   """Simulates one sequence for both the writer and `source.simulated_frames`: returns (LiDAR
   poses [frames, 4, 4] relative to frame 0 as written, jitter and drift included; a lazy iterator
   of (t, points [N, 4] float32, labels [N] uint32); the world). Arguments as in write_sequence."""
-  sp = SENSOR if columns is None else hdl64e.KittiSensor(columns=columns)
+  sp = SENSOR if columns is None else sensor_lib.kitti_sensor(columns)
   seq_i = int(seq)
   rng = np.random.default_rng([seed, seq_i, 0, 64])
   w = kitti_world.build_kitti_world(rng, frames, density=density, scene_kind=SCENE_OF.get(seq),
@@ -71,23 +70,4 @@ def write_sequence(out: str, seq: str, frames: int, seed: int, pose_noise: float
   `columns` reduces the azimuth resolution (tests); `drift(rng, n, sigma)` and `calib()` come
   from `simulate` (pose drift and the KITTI-like Tr)."""
   rel, sweeps, w = sequence_frames(seq, frames, seed, pose_noise, density, columns, drift)
-  seq_dir = os.path.join(out, "sequences", seq)
-  stats = {"points": 0, "moving": 0, "vehicle_static": 0, "background": 0,
-           "scene": w.scene.kind}
-  for t, pts, lab in sweeps:
-    kitti_io.write_scan(kitti_io.scan_path(seq_dir, t), pts)
-    kitti_io.write_labels(kitti_io.label_path(seq_dir, t), lab)
-    s = lab & 0xFFFF
-    stats["points"] += int(s.size)
-    stats["moving"] += int((s >= 251).sum())
-    stats["vehicle_static"] += int(np.isin(s, (10, 13, 18, 20)).sum())
-    stats["background"] += int(((s >= 40) & (s < 251)).sum())
-  tr, p = calib()
-  kitti_io.write_poses(os.path.join(seq_dir, "poses.txt"), kitti_io.lidar_to_camera_poses(rel, tr))
-  kitti_io.write_calib(os.path.join(seq_dir, "calib.txt"), tr, p)
-  kitti_io.write_times(os.path.join(seq_dir, "times.txt"), np.arange(frames) * kitti_world.DT)
-  stats["frames"] = frames
-  stats["ego_speed_max"] = float(w.ego_speed.max())
-  stats["ego_speed_min"] = float(w.ego_speed.min())
-  stats["mount_height"] = float(w.mount[0])
-  return stats
+  return scene.write_frames(out, seq, rel, sweeps, w, calib())

@@ -20,7 +20,7 @@ from typing import Iterator
 import numpy as np
 
 from streammos_jax.data import kitti_io
-from streammos_jax.synthetic import kitti_sim
+from streammos_jax.synthetic import kitti_sim, raycast, scene
 from streammos_jax.synthetic import sensor as sensor_lib
 from streammos_jax.synthetic import world as world_lib
 
@@ -98,15 +98,15 @@ def _drift(rng: np.random.Generator, n: int, sigma: float) -> np.ndarray:
   return out
 
 
-def simulate_frame(w: world_lib.World, pose: np.ndarray, t: int, sp: sensor_lib.SensorPreset,
+def simulate_frame(w: world_lib.World, pose: np.ndarray, t: int, sp: sensor_lib.SensorSpec,
                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
   """Casts one sweep at LiDAR pose `pose` (4x4 LiDAR->world): points [N,4], labels [N]."""
   dirs_l = sensor_lib.ray_directions(sp, t)
   dirs = dirs_l @ pose[:3, :3].T
   origin = pose[:3, 3]
-  dyn = w.dynamic_prims(t)
-  prims = [w.static[k] for k in ("box", "cyl", "ell")] + [dyn[k] for k in ("box", "cyl", "ell")]
-  t_hit, best, pts = sensor_lib.cast(origin, dirs, prims, w.ground, sp.max_range, rng)
+  prims = w.tables(t)
+  h = raycast.cast(origin, dirs, prims, w.cast_ground, sp.max_range, rng, sp.cast)
+  t_hit, best, pts = h.t, h.prim, h.xyz
   sem = np.concatenate([p.sem for p in prims])
   inst = np.concatenate([p.inst for p in prims])
   refl = np.concatenate([p.refl for p in prims])
@@ -160,24 +160,7 @@ def write_sequence(out: str, seq: str, frames: int, sensor: str, seed: int,
     return kitti_sim.write_sequence(out, seq, frames, seed, pose_noise, density, drift=_drift,
                                     calib=kitti_calib)
   rel, sweeps, w = sequence_frames(seq, frames, sensor, seed, pose_noise, density)
-  seq_dir = os.path.join(out, "sequences", seq)
-  stats = {"points": 0, "moving": 0, "vehicle_static": 0, "background": 0}
-  for t, pts, lab in sweeps:
-    kitti_io.write_scan(kitti_io.scan_path(seq_dir, t), pts)
-    kitti_io.write_labels(kitti_io.label_path(seq_dir, t), lab)
-    s = lab & 0xFFFF
-    stats["points"] += int(s.size)
-    stats["moving"] += int((s >= 251).sum())
-    stats["vehicle_static"] += int(np.isin(s, (world_lib.CAR, world_lib.TRUCK)).sum())
-    stats["background"] += int((s >= 40).sum() - (s >= 251).sum())
-  tr, p = kitti_calib()
-  kitti_io.write_poses(os.path.join(seq_dir, "poses.txt"), kitti_io.lidar_to_camera_poses(rel, tr))
-  kitti_io.write_calib(os.path.join(seq_dir, "calib.txt"), tr, p)
-  kitti_io.write_times(os.path.join(seq_dir, "times.txt"), np.arange(frames) * world_lib.DT)
-  stats["frames"] = frames
-  stats["ego_speed_max"] = float(w.ego_speed.max())
-  stats["ego_speed_min"] = float(w.ego_speed.min())
-  return stats
+  return scene.write_frames(out, seq, rel, sweeps, w, kitti_calib())
 
 
 def preset_jobs(preset: str, frames: int | None = None, sequences: list[str] | None = None
@@ -223,9 +206,7 @@ def generate(out: str, preset: str = "small", seed: int = 0, frames: int | None 
         if verbose:
           print(f"sequence {s}: {jobs[s]} frames", flush=True)
   summary = {
-      "preset": preset, "sensor": dataclasses.asdict(sensor_lib.PRESETS[ds.sensor]
-                                                     if ds.sensor in sensor_lib.PRESETS
-                                                     else kitti_sim.SENSOR),
+      "preset": preset, "sensor": sensor_lib.SENSORS[ds.sensor].summary(),
       "seed": seed, "pose_noise": pose_noise,
       "splits": {sp: sorted(s for s, (x, _) in seqs.items() if x == sp)
                  for sp in ("train", "val", "test")},

@@ -25,14 +25,15 @@ import dataclasses
 
 import numpy as np
 
-DT = 0.1                      # 10 Hz
+from streammos_jax.synthetic.classes import (BICYCLIST, BUILDING, CAR, FENCE, PARKING, PERSON,
+                                             POLE, ROAD, SIDEWALK, SIGN, TERRAIN, TRUCK, TRUNK,
+                                             VEGETATION, moving_id)
+from streammos_jax.synthetic.primitives import PrimBuilder, Prims
+from streammos_jax.synthetic.scene import DT
+
 MOVING_SPEED = 0.5            # m/s, the moving-label threshold
 SENSOR_HEIGHT = 1.73          # m above ground (KITTI)
 
-ROAD, PARKING, SIDEWALK, BUILDING, FENCE = 40, 44, 48, 50, 51
-VEGETATION, TRUNK, TERRAIN, POLE, SIGN = 70, 71, 72, 80, 81
-CAR, TRUCK, PERSON, BICYCLIST = 10, 18, 30, 31
-MOVING_ID = {CAR: 252, TRUCK: 258, PERSON: 254, BICYCLIST: 253}
 
 LANE = 3.5
 BIKE_EDGE, PARK_EDGE, WALK_EDGE = 8.5, 11.0, 14.0
@@ -40,14 +41,6 @@ CROSS_HALF, CROSS_WALK = 5.5, 8.0        # cross street half width, its sidewalk
 STOP_LINE_MAIN = 9.5                     # main-road stop line, distance before the crossing
 STOP_LINE_CROSS = 15.5                   # cross-street stop line, |d| from the main road axis
 CROSS_LEN = 110.0                        # cross streets extend this far from the main road
-
-
-def moving_id(sem: np.ndarray) -> np.ndarray:
-  """Static semantic id -> moving id (identity for classes that cannot move)."""
-  out = np.asarray(sem).copy()
-  for s, m in MOVING_ID.items():
-    out[sem == s] = m
-  return out
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -107,56 +100,6 @@ class Road:
   def lateral(self, x, y):
     """Approximate signed lateral offset of world points from the centre line."""
     return (y - self.center(x)) * np.cos(self.heading(x))
-
-
-# ----------------------------------------------------------------------------- primitives
-
-@dataclasses.dataclass
-class Prims:
-  """A table of one primitive kind. `p` holds the geometry columns:
-
-  box: cx, cy, cz, hx, hy, hz, yaw; cyl: cx, cy, z0, z1, r; ell: cx, cy, cz, ax, ay, az.
-  Per-primitive attributes: sem (static id), inst (instance id, 0 for stuff), refl (remission),
-  agent (index into the agent table, -1 for static), noisy (ellipsoid crowns).
-  """
-  kind: str
-  p: np.ndarray
-  sem: np.ndarray
-  inst: np.ndarray
-  refl: np.ndarray
-  agent: np.ndarray
-  noisy: np.ndarray
-
-  @staticmethod
-  def empty(kind: str) -> "Prims":
-    n = {"box": 7, "cyl": 5, "ell": 6}[kind]
-    return Prims(kind, np.zeros((0, n)), np.zeros(0, np.int64), np.zeros(0, np.int64),
-                 np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool))
-
-  def __len__(self) -> int:
-    return self.p.shape[0]
-
-
-class _Builder:
-  """Collects primitives row by row, then freezes them into `Prims` tables."""
-
-  def __init__(self):
-    self.rows = {"box": [], "cyl": [], "ell": []}
-
-  def add(self, kind, geom, sem, inst=0, refl=0.3, agent=-1, noisy=False):
-    self.rows[kind].append((list(geom), sem, inst, refl, agent, noisy))
-
-  def build(self) -> dict[str, Prims]:
-    out = {}
-    for kind, rows in self.rows.items():
-      if not rows:
-        out[kind] = Prims.empty(kind)
-        continue
-      g, s, i, r, a, n = zip(*rows)
-      out[kind] = Prims(kind, np.array(g, np.float64), np.array(s, np.int64),
-                        np.array(i, np.int64), np.array(r, np.float64),
-                        np.array(a, np.int64), np.array(n, bool))
-    return out
 
 
 def vehicle_shape(rng: np.random.Generator, kind: int) -> list[tuple]:
@@ -232,6 +175,19 @@ class World:
     mark |= np.abs(ad - BIKE_EDGE) < 0.08
     refl = np.where(mark & (ad < BIKE_EDGE + 0.2) & ~cross_road, 0.6, refl)
     return sem, refl
+
+  def tables(self, t: int) -> list[Prims]:
+    """Static then frame-t agent tables, box, cyl, ell each (`scene.SceneModel`)."""
+    dyn = self.dynamic_prims(t)
+    kinds = ("box", "cyl", "ell")
+    return [self.static[k] for k in kinds] + [dyn[k] for k in kinds]
+
+  @property
+  def cast_ground(self) -> Ground:
+    return self.ground
+
+  def summary_fields(self) -> tuple[dict, dict]:
+    return {}, {}
 
   def dynamic_prims(self, t: int) -> dict[str, Prims]:
     """Agent primitives placed at frame t, with moving ids where the agent moves."""
@@ -360,7 +316,7 @@ def build_world(rng: np.random.Generator, frames: int, warmup: int = 30,
   crossings = np.array(crossings)
   near_cross = lambda xx, m: len(crossings) and np.min(np.abs(crossings - xx)) < m
 
-  sb = _Builder()
+  sb = PrimBuilder()
   inst = [0]
 
   def new_inst():
@@ -461,7 +417,7 @@ def build_world(rng: np.random.Generator, frames: int, warmup: int = 30,
   static = sb.build()
 
   # ---- traffic
-  ab = _Builder()
+  ab = PrimBuilder()
   a_sem, a_lane, a_u, a_len, a_v0, a_amax, a_hold, a_inst, a_kind = [], [], [], [], [], [], [], [], []
   lanes: list[Lane] = []
 
