@@ -20,8 +20,10 @@ HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 DRIVER = r'''
 import json, sys, time, hashlib
+ckpt, root, seq, side, tree = sys.argv[1:6]
+sys.meta_path[:] = [f for f in sys.meta_path if "editable" not in getattr(f, "__name__", type(f).__name__)]
+sys.path.insert(0, tree)                 # this side's package, not the installed (editable) one
 import numpy as np
-ckpt, root, seq, side = sys.argv[1:5]
 if side == "before":
   from streammos_jax.evaluation.checkpoint_loading import load_model
   from streammos_jax.data.dataset import SemanticKittiSequences
@@ -42,6 +44,9 @@ else:
     def add(self, frame, labels, seg): h.update(labels["V"].tobytes())
   def run():
     return evaluate(Segmenter(config, variables), kitti_frames(root, [seq]), progress=False, sinks=[Hash()])
+import streammos_jax
+sys.stdin.readline()
+print(streammos_jax.__file__, flush=True)
 for line in sys.stdin:
   h = hashlib.sha256()
   t0 = time.perf_counter()
@@ -62,9 +67,13 @@ def main() -> None:
   procs = {}
   for side, tree in (("before", os.path.abspath(args.before)), ("after", HERE)):
     env = dict(os.environ, PYTHONPATH=tree)
-    procs[side] = subprocess.Popen([sys.executable, "-c", DRIVER, args.checkpoint, args.data, args.seq, side],
+    procs[side] = subprocess.Popen([sys.executable, "-c", DRIVER, args.checkpoint, args.data, args.seq, side, tree],
                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env, cwd=HERE)
   runs = {s: [] for s in procs}
+  for side, p in procs.items():
+    p.stdin.write("go\n")              # where each side's package comes from, checked
+    p.stdin.flush()
+    print(f"{side}: {p.stdout.readline().strip()}", flush=True)
   for k in range(args.repeats + 1):   # the first run compiles and warms up: not counted
     for side, p in procs.items():     # alternating, one side at a time
       p.stdin.write("go\n")

@@ -38,7 +38,8 @@ class Prediction:
   probs_Nx3: np.ndarray         # float32 motion softmax per point (zeros where unseen)
   movable_N: np.ndarray | None  # int32 movable label per point (head 2), else None
   pad_points: int               # points per frame the network ran at (its bucket); 0: no network
-  net_ms: float                 # dispatch to result ready
+  net_ms: float                 # dispatch to result ready (in `stream`, overlapping the voting of
+                                # the scan before when the next scan was already waiting)
 
 
 def make_eval_step(config):
@@ -133,6 +134,11 @@ class NetworkPredictor:
 
   def predict(self, prep: _Prepared) -> Prediction:
     """Runs the step on a prepared scan, carrying the feature memory."""
+    return self.collect(self.dispatch(prep))
+
+  def dispatch(self, prep: _Prepared):
+    """Starts the step (JAX runs it asynchronously); `collect` waits for it. Scans are dispatched
+    in order; the next may be dispatched before the last is collected."""
     e = self.config.eval
     restart = prep.new_sequence and (self._memory is None or e.feature_memory_reset == "sequence")
     if restart or self._memory is None or (0 < e.feature_memory_reset_every <= self._since_reset):
@@ -141,6 +147,12 @@ class NetworkPredictor:
     self._since_reset += 1
     t0 = time.perf_counter()
     motion, movable, self._memory = self.step_fn(self.variables, self._memory, prep.batch)
+    return prep, motion, movable, t0
+
+  def collect(self, handle) -> Prediction:
+    """The dispatched step's output mapped back onto every point of the scan."""
+    prep, motion, movable, t0 = handle
+    e = self.config.eval
     motion = np.asarray(motion)
     movable = None if movable is None else np.asarray(movable)
     net_ms = (time.perf_counter() - t0) * 1e3

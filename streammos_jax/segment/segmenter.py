@@ -17,6 +17,8 @@ window) done by a background thread while the current one runs.
 from __future__ import annotations
 
 import dataclasses
+import queue
+import threading
 import time
 from typing import Iterable, Iterator
 
@@ -25,7 +27,6 @@ import numpy as np
 from streammos_jax.checkpoint.loading import load_model
 from streammos_jax.config import apply_overrides
 from streammos_jax.data.frames import Frame
-from streammos_jax.data.loader import background
 from streammos_jax.errors import ConfigError
 from streammos_jax.segment.network import NetworkPredictor, Prediction
 from streammos_jax.voting import long_term as voting
@@ -42,6 +43,47 @@ class FrameOutput:
   labels: dict[str, np.ndarray]  # variant -> uint8 [N]
   prediction: Prediction         # the predictor's raw_N / probs_Nx3 / movable_N / pad_points
   timings: dict[str, float]      # network_ms, voting_ms, total_ms (total: in this call)
+
+
+_EMPTY, _DONE = object(), object()
+
+
+class _Ahead:
+  """Runs a generator in a daemon thread, `depth` items ahead; `get` may poll without waiting.
+  An error of the generator reaches the consumer at the item where it happened."""
+
+  def __init__(self, gen, depth: int):
+    self._q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    self._stop = threading.Event()
+    self._thread = threading.Thread(target=self._run, args=(gen,), daemon=True)
+    self._thread.start()
+
+  def _run(self, gen) -> None:
+    try:
+      for item in gen:
+        if self._stop.is_set():
+          return
+        self._q.put(item)
+      self._q.put(_DONE)
+    except BaseException as e:   # forwarded to the consumer
+      self._q.put(e)
+
+  def get(self, block: bool):
+    try:
+      item = self._q.get(block=block)
+    except queue.Empty:
+      return _EMPTY
+    if isinstance(item, BaseException):
+      raise item
+    return item
+
+  def close(self) -> None:
+    self._stop.set()
+    while self._thread.is_alive():
+      try:
+        self._q.get_nowait()
+      except queue.Empty:
+        self._thread.join(0.05)
 
 
 class Segmenter:
@@ -95,10 +137,16 @@ class Segmenter:
     """Labels of one scan: float32 [N, 4] x, y, z, remission in the LiDAR frame; its LiDAR pose
     in a fixed world frame (float [4, 4])."""
     t0 = time.perf_counter()
-    return self._finish(self._prepare(points_Nx4, pose_4x4), t0)
+    prep = self._prepare(points_Nx4, pose_4x4)
+    return self._finish(prep, self._dispatch(prep), t0)
 
   def stream(self, frames: Iterable[Frame], prefetch: int = 2) -> Iterator[tuple[Frame, dict[str, np.ndarray]]]:
-    """(frame, labels) for every frame of a source, resetting at each new `frame.seq`."""
+    """(frame, labels) for every frame of a source, resetting at each new `frame.seq`.
+
+    A background thread reads and prepares the scans ahead. When the next scan is already
+    prepared, its network step is dispatched before the current scan is voted (the device works
+    while the host votes); a scan's labels never wait for a scan that has not arrived.
+    """
     def prepared():
       prev = None
       for frame in frames:
@@ -107,8 +155,24 @@ class Segmenter:
           prev = frame.seq
         yield frame, self._prepare(frame.points_Nx4, frame.pose_4x4, frame.name or f"{frame.seq}/{frame.idx}")
 
-    for frame, prep in background(prepared(), prefetch):
-      yield frame, self._finish(prep, time.perf_counter())
+    ahead = _Ahead(prepared(), prefetch)
+    try:
+      item = ahead.get(block=True)
+      pending = None if item is _DONE else (item[0], item[1], self._dispatch(item[1]), time.perf_counter())
+      while pending is not None:
+        item = ahead.get(block=False)
+        nxt = None
+        if item is not _EMPTY and item is not _DONE:   # already here: start its network step now
+          nxt = (item[0], item[1], self._dispatch(item[1]), time.perf_counter())
+        frame, prep, handle, t0 = pending
+        yield frame, self._finish(prep, handle, t0)
+        if item is _EMPTY:                               # not here yet: wait for it
+          item = ahead.get(block=True)
+          if item is not _DONE:
+            nxt = (item[0], item[1], self._dispatch(item[1]), time.perf_counter())
+        pending = nxt
+    finally:
+      ahead.close()
 
   # ------------------------------------------------------------------------------------------ steps
 
@@ -122,13 +186,16 @@ class Segmenter:
                        f"{points.shape} and {pose.shape}")
     return self.predictor.prepare(points, pose, new, name), points[:, :3], pose, new
 
-  def _finish(self, prepared, t0: float) -> dict[str, np.ndarray]:
-    prep, xyz_Nx3, pose_4x4, new = prepared
+  def _dispatch(self, prepared):
+    return self.predictor.dispatch(prepared[0])
+
+  def _finish(self, prepared, handle, t0: float) -> dict[str, np.ndarray]:
+    _, xyz_Nx3, pose_4x4, new = prepared
     if new:
       self._votes.reset()
       if self._votes_i is not None:
         self._votes_i.reset()
-    pred = self.predictor.predict(prep)
+    pred = self.predictor.collect(handle)
     t1 = time.perf_counter()
     labels = self._vote(xyz_Nx3, pose_4x4, pred)
     t2 = time.perf_counter()
