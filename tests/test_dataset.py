@@ -231,12 +231,29 @@ def test_loader_deterministic_resume(ds, tiny_config):
   assert sorted(e0) == list(range(12))  # an epoch is a permutation
 
 
-def test_eval_windows_in_order(ds):
-  got = [(s, i) for s, i, _ in loader.eval_windows(ds, ["01", "02"])]
-  assert got == [("01", i) for i in range(5)] + [("02", i) for i in range(4)]
-  it = loader.eval_windows(ds, ["00"])
-  next(it)
-  it.close()  # stopping early shuts the thread down
+def test_prefetch_order_poll_errors_and_close():
+  import threading
+  gate = threading.Event()
+
+  def gen():
+    yield 0
+    gate.wait(5)
+    yield 1
+    raise KeyError("bad scan")
+
+  ahead = loader.Prefetch(gen(), depth=2)
+  assert ahead.get() == 0
+  assert ahead.get(block=False) is loader.EMPTY   # 1 is not there yet: polling does not wait
+  gate.set()
+  assert ahead.get() == 1
+  with pytest.raises(KeyError, match="bad scan"):
+    ahead.get()
+  ahead.close()
+  long = loader.Prefetch(iter(range(100)), depth=2)
+  assert long.get() == 0
+  long.close()                                      # stopping early shuts the thread down
+  assert not long._thread.is_alive()
+  assert [loader.Prefetch(iter([7])).get() for _ in range(1)] == [7]
 
 
 def test_loader_process_backend_matches_threads(ds):

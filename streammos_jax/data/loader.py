@@ -136,43 +136,43 @@ class TrainLoader:
     self.close()
 
 
-def background(gen, depth: int = 2):
-  """Runs generator `gen` in a daemon thread, `depth` items ahead; errors reach the consumer."""
-  q: queue.Queue = queue.Queue(maxsize=max(1, depth))
-  stop = threading.Event()
-  done = object()
+EMPTY, DONE = object(), object()
 
-  def produce():
+
+class Prefetch:
+  """Runs a generator in a daemon thread, `depth` items ahead. `get(block=False)` polls: EMPTY when
+  the next item is not ready yet, DONE after the last; an error of the generator reaches the
+  consumer at the item where it happened. `close()` stops the thread."""
+
+  def __init__(self, gen, depth: int = 2):
+    self._q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    self._stop = threading.Event()
+    self._thread = threading.Thread(target=self._run, args=(gen,), daemon=True)
+    self._thread.start()
+
+  def _run(self, gen) -> None:
     try:
       for item in gen:
-        if stop.is_set():
+        if self._stop.is_set():
           return
-        q.put(item)
-      q.put(done)
+        self._q.put(item)
+      self._q.put(DONE)
     except BaseException as e:  # forwarded to the consumer
-      q.put(e)
+      self._q.put(e)
 
-  th = threading.Thread(target=produce, daemon=True)
-  th.start()
-  try:
-    while True:
-      item = q.get()
-      if item is done:
-        return
-      if isinstance(item, BaseException):
-        raise item
-      yield item
-  finally:
-    stop.set()
-    while th.is_alive():
+  def get(self, block: bool = True):
+    try:
+      item = self._q.get(block=block)
+    except queue.Empty:
+      return EMPTY
+    if isinstance(item, BaseException):
+      raise item
+    return item
+
+  def close(self) -> None:
+    self._stop.set()
+    while self._thread.is_alive():
       try:
-        q.get_nowait()
+        self._q.get_nowait()
       except queue.Empty:
-        th.join(0.05)
-
-
-def eval_windows(dataset, sequences=None, prefetch: int = 2):
-  """Yields (seq, idx, window) in sequence order (eval mode), loaded by a background thread."""
-  seqs = list(sequences) if sequences is not None else dataset.sequences
-  return background(((seq, idx, dataset.window(seq, idx, "eval"))
-                     for seq in seqs for idx in dataset.sequence_frames(seq)), prefetch)
+        self._thread.join(0.05)

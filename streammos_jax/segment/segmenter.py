@@ -17,8 +17,6 @@ window) done by a background thread while the current one runs.
 from __future__ import annotations
 
 import dataclasses
-import queue
-import threading
 import time
 from typing import Iterable, Iterator
 
@@ -27,6 +25,7 @@ import numpy as np
 from streammos_jax.checkpoint.loading import load_model
 from streammos_jax.config import apply_overrides
 from streammos_jax.data.frames import Frame
+from streammos_jax.data.loader import DONE, EMPTY, Prefetch
 from streammos_jax.errors import ConfigError
 from streammos_jax.segment.network import NetworkPredictor, Prediction
 from streammos_jax.voting import long_term as voting
@@ -43,47 +42,6 @@ class FrameOutput:
   labels: dict[str, np.ndarray]  # variant -> uint8 [N]
   prediction: Prediction         # the predictor's raw_N / probs_Nx3 / movable_N / pad_points
   timings: dict[str, float]      # network_ms, voting_ms, total_ms (total: in this call)
-
-
-_EMPTY, _DONE = object(), object()
-
-
-class _Ahead:
-  """Runs a generator in a daemon thread, `depth` items ahead; `get` may poll without waiting.
-  An error of the generator reaches the consumer at the item where it happened."""
-
-  def __init__(self, gen, depth: int):
-    self._q: queue.Queue = queue.Queue(maxsize=max(1, depth))
-    self._stop = threading.Event()
-    self._thread = threading.Thread(target=self._run, args=(gen,), daemon=True)
-    self._thread.start()
-
-  def _run(self, gen) -> None:
-    try:
-      for item in gen:
-        if self._stop.is_set():
-          return
-        self._q.put(item)
-      self._q.put(_DONE)
-    except BaseException as e:   # forwarded to the consumer
-      self._q.put(e)
-
-  def get(self, block: bool):
-    try:
-      item = self._q.get(block=block)
-    except queue.Empty:
-      return _EMPTY
-    if isinstance(item, BaseException):
-      raise item
-    return item
-
-  def close(self) -> None:
-    self._stop.set()
-    while self._thread.is_alive():
-      try:
-        self._q.get_nowait()
-      except queue.Empty:
-        self._thread.join(0.05)
 
 
 class Segmenter:
@@ -155,20 +113,20 @@ class Segmenter:
           prev = frame.seq
         yield frame, self._prepare(frame.points_Nx4, frame.pose_4x4, frame.name or f"{frame.seq}/{frame.idx}")
 
-    ahead = _Ahead(prepared(), prefetch)
+    ahead = Prefetch(prepared(), prefetch)
     try:
       item = ahead.get(block=True)
-      pending = None if item is _DONE else (item[0], item[1], self._dispatch(item[1]), time.perf_counter())
+      pending = None if item is DONE else (item[0], item[1], self._dispatch(item[1]), time.perf_counter())
       while pending is not None:
         item = ahead.get(block=False)
         nxt = None
-        if item is not _EMPTY and item is not _DONE:   # already here: start its network step now
+        if item is not EMPTY and item is not DONE:   # already here: start its network step now
           nxt = (item[0], item[1], self._dispatch(item[1]), time.perf_counter())
         frame, prep, handle, t0 = pending
         yield frame, self._finish(prep, handle, t0)
-        if item is _EMPTY:                               # not here yet: wait for it
+        if item is EMPTY:                               # not here yet: wait for it
           item = ahead.get(block=True)
-          if item is not _DONE:
+          if item is not DONE:
             nxt = (item[0], item[1], self._dispatch(item[1]), time.perf_counter())
         pending = nxt
     finally:
