@@ -171,6 +171,8 @@ class Segmenter:
     e, grid = self.config.eval, self.config.grid
     raw = pred.raw_N
     out = {"raw": raw}
+    if self.variants == ("raw",):   # nothing votes (e.g. training's validation): no voting memory
+      return out
     mem_xyz, mem_labels = self._votes.get(pose_4x4)
     out["V"] = voting.voxel_vote(xyz_Nx3, raw, mem_xyz, mem_labels, tuple(e.voxel_size),
                                  tuple(grid.crop_min), tuple(grid.crop_max))
