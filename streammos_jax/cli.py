@@ -12,11 +12,6 @@ from streammos_jax.errors import USER_ERRORS
 from streammos_jax.xla_options import enable_compilation_cache
 
 
-def user_errors() -> tuple[type, ...]:
-  """Exceptions that mean bad input: printed as one line, never a traceback."""
-  return USER_ERRORS
-
-
 def run_absl(run, main) -> int:
   """absl's app.run with flag errors and user errors reduced to one line on stderr."""
   try:

@@ -181,11 +181,12 @@ class SemanticKittiSequences:
                        s.poses_Sx4x4[s.indices[max(pos - n, 0)]]) for n, fr in enumerate(loaded)]
     out = eval_window(scans, self.config, pad_to, name=kitti_io.scan_path(s.path, idx))
     keep = out["index_P"] >= 0
+    cur = loaded[0]
+    rows = np.searchsorted(cur.orig_index_N, out["index_P"][keep])   # slots -> the frame's finite points
     out["mos_P"] = np.zeros(keep.size, np.int32)
     out["movable_P"] = np.zeros(keep.size, np.int32)
-    cur = loaded[0]
-    out["mos_P"][:keep.sum()] = cur.mos_N[np.searchsorted(cur.orig_index_N, out["index_P"][keep])]
-    out["movable_P"][:keep.sum()] = cur.movable_N[np.searchsorted(cur.orig_index_N, out["index_P"][keep])]
+    out["mos_P"][:rows.size] = cur.mos_N[rows]
+    out["movable_P"][:rows.size] = cur.movable_N[rows]
     out["has_labels"] = cur.sem_N is not None
     return out
 

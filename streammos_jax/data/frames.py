@@ -8,6 +8,7 @@ writing) read the rest. Other sources: `pipeline.source.folder_frames` (a folder
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from typing import Iterator, Sequence
 
@@ -27,12 +28,12 @@ class Frame:
   labels_N: np.ndarray | None   # raw SemanticKITTI uint32 labels (semantic | instance << 16), or None
   name: str = ""                # the scan's file stem, where it came from a file
 
-  @property
+  @functools.cached_property
   def truth_N(self) -> np.ndarray | None:
     """MOS ground truth (0 unknown, 1 static, 2 moving), None without labels."""
     return None if self.labels_N is None else label_maps.mos_lut(self.labels_N)
 
-  @property
+  @functools.cached_property
   def semantic_N(self) -> np.ndarray | None:
     """SemanticKITTI semantic ids (labels & 0xFFFF), None without labels."""
     return None if self.labels_N is None else label_maps.semantic(self.labels_N)

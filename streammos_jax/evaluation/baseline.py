@@ -136,13 +136,11 @@ class BaselinePredictor:
   def prepare(self, points_Nx4: np.ndarray, pose_4x4: np.ndarray, new_sequence: bool, name: str = ""):
     return points_Nx4, pose_4x4, new_sequence
 
-  def dispatch(self, prep) -> Prediction:
-    return self.predict(prep)
-
   def collect(self, handle: Prediction) -> Prediction:
     return handle
 
-  def predict(self, prep) -> Prediction:
+  def dispatch(self, prep) -> Prediction:
+    """Labels the scan right away (host code: nothing to wait for in `collect`)."""
     points_Nx4, pose_4x4, new_sequence = prep
     if new_sequence:
       self._history.reset()

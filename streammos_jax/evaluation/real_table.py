@@ -97,7 +97,7 @@ def real_table(config, variables, sources: list[tuple[str, list[str]]], *, predi
     seg = (Segmenter(config, variables, tta=tta, step_fn=step_fn) if predictor is None
            else Segmenter(config, predictor=predictor()))
     out = evaluate(seg, kitti_frames(root, list(seqs), max_frames), render_dir=render_dir, progress=progress,
-                   sinks=[scorer, errors])
+                   sinks=[errors], scorer=scorer)
     per_source.append({"root": os.path.normpath(root), "sequences": list(seqs), "frames": out["frames"],
                        "timing_ms": out["timing_ms"], "pad_sizes": out.get("pad_sizes", [])})
   result = {"variants": variants, "sources": per_source, "frames": errors.frames,

@@ -91,16 +91,17 @@ def _pct(xs: list[float], q: float) -> float:
 
 def evaluate(seg: Segmenter, frames: Iterable[Frame], *, out_dir: str | None = None,
              render_dir: str | None = None, progress: bool = True, total: int | None = None,
-             sinks: Sequence = ()) -> dict:
+             sinks: Sequence = (), scorer: Scorer | None = None) -> dict:
   """Streams `frames` through `seg`; returns IoUs, precision and recall per variant, and timings.
 
   `sinks` are more objects with `add(frame, labels, seg)` (extra statistics); `total` (the progress
-  bar's) defaults to `len(frames)` where the source has one.
+  bar's) defaults to `len(frames)` where the source has one; `scorer` is one to add to (shared
+  over several calls, as the real-data table over its folders), else a new one.
   """
   from tqdm import tqdm
   if total is None and hasattr(frames, "__len__"):
     total = len(frames)
-  scorer = Scorer(seg.variants)
+  scorer = scorer if scorer is not None else Scorer(seg.variants)
   final = final_variant(seg.variants)
   all_sinks = [scorer] + ([PredictionWriter(out_dir, final)] if out_dir else [])
   renderer = BevRenderer(render_dir, seg.config, final, scorer) if render_dir else None

@@ -98,12 +98,6 @@ def ensure_model(config, workdir: str, table: str, variant: V.Variant, progress:
           "shared": os.path.normpath(model_dir) != os.path.normpath(own_dir)}
 
 
-def split_frames(config, split: str):
-  """(frames of the split's sequences under data.root, the sequence names)."""
-  seqs = list(config.data[f"{split}_sequences"])
-  return kitti_frames(config.data.root, seqs), seqs
-
-
 def evaluate_network(config, model_dir: str, stage: int, split: str = "val", max_frames: int = -1,
                      with_instance_only: bool = False, progress: bool = True) -> dict:
   """Evaluates the model folder's best (else latest) checkpoint of `stage` with `config`'s eval

@@ -127,12 +127,13 @@ def run_pipeline(scans: str | source.ScanFolder, config, variables, out_dir: str
     if recorder is not None:
       recorder.close()
   total_s = time.perf_counter() - t_start
+  timing = seg.timing_ms()
   summary = {"scans": folder.path, "frames": len(frame_ms), "format": folder.ext, "variant": variant,
              "eval_points": eval_points, "poses": pose_info, "warnings": warnings,
              "predictions": os.path.join(out_dir, "predictions"),
              "frames_per_s": len(frame_ms) / total_s if total_s > 0 else float("nan"),
-             "timing_ms": {"network_median": seg.timing_ms()["network_median"],
-                           "voting_median": seg.timing_ms()["voting_median"],
+             "timing_ms": {"network_median": timing["network_median"],
+                           "voting_median": timing["voting_median"],
                            "frame_median": _median(frame_ms[1:])}}
   if write_static:
     summary["static"] = os.path.join(out_dir, "static")

@@ -132,10 +132,6 @@ class NetworkPredictor:
     return _Prepared(flip_window(window, self.config, self.tta), window["index_P"], window["num_points"],
                      new_sequence)
 
-  def predict(self, prep: _Prepared) -> Prediction:
-    """Runs the step on a prepared scan, carrying the feature memory."""
-    return self.collect(self.dispatch(prep))
-
   def dispatch(self, prep: _Prepared):
     """Starts the step (JAX runs it asynchronously); `collect` waits for it. Scans are dispatched
     in order; the next may be dispatched before the last is collected."""
