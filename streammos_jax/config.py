@@ -42,22 +42,15 @@ def _import_config(path: str) -> ml_collections.ConfigDict:
   return module.get_config()
 
 
-def _keys(config, prefix: str = "") -> set[str]:
+def _keys(config, prefix: str = "", leaves: bool = False) -> set[str]:
+  """Dotted keys of a ConfigDict: every key, or (`leaves`) only those that hold values."""
   out = set()
   for k, v in config.items():
-    out.add(prefix + k)
-    if isinstance(v, ml_collections.ConfigDict):
-      out |= _keys(v, prefix + k + ".")
-  return out
-
-
-def _leaf_keys(config, prefix: str = "") -> set[str]:
-  out = set()
-  for k, v in config.items():
-    if isinstance(v, ml_collections.ConfigDict):
-      out |= _leaf_keys(v, prefix + k + ".")
-    else:
+    group = isinstance(v, ml_collections.ConfigDict)
+    if not (leaves and group):
       out.add(prefix + k)
+    if group:
+      out |= _keys(v, prefix + k + ".", leaves)
   return out
 
 
@@ -68,7 +61,7 @@ def reference_config() -> ml_collections.ConfigDict:
 
 def missing_keys(config) -> list[str]:
   """Keys of the reference config that `config` lacks."""
-  return sorted(_leaf_keys(reference_config()) - _keys(config))
+  return sorted(_keys(reference_config(), leaves=True) - _keys(config))
 
 
 def check_complete(config, source: str) -> None:

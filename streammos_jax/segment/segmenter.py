@@ -96,7 +96,7 @@ class Segmenter:
     in a fixed world frame (float [4, 4])."""
     t0 = time.perf_counter()
     prep = self._prepare(points_Nx4, pose_4x4)
-    return self._finish(prep, self._dispatch(prep), t0)
+    return self._finish(prep, self.predictor.dispatch(prep[0]), t0)
 
   def stream(self, frames: Iterable[Frame], prefetch: int = 2) -> Iterator[tuple[Frame, dict[str, np.ndarray]]]:
     """(frame, labels) for every frame of a source, resetting at each new `frame.seq`.
@@ -113,22 +113,21 @@ class Segmenter:
           prev = frame.seq
         yield frame, self._prepare(frame.points_Nx4, frame.pose_4x4, frame.name or f"{frame.seq}/{frame.idx}")
 
+    def start(item):   # (frame, prepared) -> its network step started
+      if item is DONE:
+        return None
+      frame, prep = item
+      return frame, prep, self.predictor.dispatch(prep[0]), time.perf_counter()
+
     ahead = Prefetch(prepared(), prefetch)
     try:
-      item = ahead.get(block=True)
-      pending = None if item is DONE else (item[0], item[1], self._dispatch(item[1]), time.perf_counter())
+      pending = start(ahead.get(block=True))
       while pending is not None:
         item = ahead.get(block=False)
-        nxt = None
-        if item is not EMPTY and item is not DONE:   # already here: start its network step now
-          nxt = (item[0], item[1], self._dispatch(item[1]), time.perf_counter())
+        nxt = None if item is EMPTY else start(item)   # already here: start its step now
         frame, prep, handle, t0 = pending
         yield frame, self._finish(prep, handle, t0)
-        if item is EMPTY:                               # not here yet: wait for it
-          item = ahead.get(block=True)
-          if item is not DONE:
-            nxt = (item[0], item[1], self._dispatch(item[1]), time.perf_counter())
-        pending = nxt
+        pending = start(ahead.get(block=True)) if item is EMPTY else nxt   # else wait for it
     finally:
       ahead.close()
 
@@ -143,9 +142,6 @@ class Segmenter:
       raise ValueError(f"{name or 'scan'}: expected points [N, 4] and a 4x4 pose, got "
                        f"{points.shape} and {pose.shape}")
     return self.predictor.prepare(points, pose, new, name), points[:, :3], pose, new
-
-  def _dispatch(self, prepared):
-    return self.predictor.dispatch(prepared[0])
 
   def _finish(self, prepared, handle, t0: float) -> dict[str, np.ndarray]:
     _, xyz_Nx3, pose_4x4, new = prepared
