@@ -46,14 +46,38 @@ def _labels(out: str, stems) -> list[np.ndarray]:
 def test_formats_round_trip(tmp_path):
   rng = np.random.default_rng(0)
   pts = np.c_[rng.normal(0, 20, (500, 3)), rng.random(500)].astype(np.float32)
-  for ext in (".bin", ".pcd", ".ply"):
-    for enc in ("ascii", "binary"):
-      path = str(tmp_path / f"s_{enc}{ext}")
-      formats.write_points(path, pts, enc)
-      got, info = formats.read_points(path)
-      assert info.num_points == 500 and info.has_intensity
+  cases = [(".bin", "binary")] + [(".pcd", e) for e in formats.PCD_ENCODINGS] + \
+      [(".ply", e) for e in formats.PLY_ENCODINGS]
+  for ext, enc in cases:
+    path = str(tmp_path / f"s_{enc}{ext}")
+    formats.write_points(path, pts, enc)
+    got, info = formats.read_points(path)
+    assert info.num_points == 500 and info.has_intensity, (ext, enc, info)
+    if (ext, enc) == (".pcd", "ascii"):   # pypcd4 writes ASCII floats with 10 decimals
+      np.testing.assert_allclose(got, pts, rtol=0, atol=1e-9)
+    else:
       np.testing.assert_array_equal(got, pts)
-      assert formats.read_header(path).num_points == 500
+    assert formats.read_header(path).num_points == 500
+
+
+def test_pcd_binary_compressed_as_pcl_writes_it(tmp_path):
+  """A binary_compressed PCD with padding fields '_' and a uint16 intensity, written with pypcd4."""
+  from pypcd4 import Encoding, PointCloud
+  rng = np.random.default_rng(3)
+  xyz = rng.normal(0, 10, (300, 3)).astype(np.float32)
+  inten = rng.integers(0, 65535, 300).astype(np.uint16)
+  pc = PointCloud.from_points([xyz[:, 0], xyz[:, 1], xyz[:, 2], inten, np.zeros(300, np.uint8)],
+                              ("x", "y", "z", "intensity", "ring"), (np.float32,) * 3 + (np.uint16, np.uint8))
+  path = str(tmp_path / "c.pcd")
+  pc.save(path, encoding=Encoding.BINARY_COMPRESSED)
+  got, info = formats.read_points(path)
+  assert info.encoding == "binary_compressed"
+  np.testing.assert_array_equal(got[:, :3], xyz)
+  np.testing.assert_allclose(got[:, 3], inten / 65535.0, rtol=1e-6)
+  data = open(path, "rb").read()
+  (tmp_path / "cut.pcd").write_bytes(data[:len(data) - 100])
+  with pytest.raises(kitti_io.DataError, match="truncated"):
+    formats.read_header(str(tmp_path / "cut.pcd"))
 
 
 def test_formats_fields_types_and_scaling(tmp_path):
@@ -96,8 +120,12 @@ def test_formats_fields_types_and_scaling(tmp_path):
 @pytest.mark.parametrize("name,content,needle", [
     ("t.pcd", b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 10\nDATA binary\n" + b"\0" * 20,
      "truncated"),
-    ("c.pcd", b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA binary_compressed\n",
-     "binary_compressed"),
+    ("c.pcd", b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 1\nPOINTS 1\nDATA binary_compressed\n",
+     "truncated"),
+    ("h.pcd", b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F Q\nWIDTH 1\nPOINTS 1\nDATA ascii\n1 2 3\n",
+     "bad PCD header"),
+    ("t.ply", b"ply\nformat binary_little_endian 1.0\nelement vertex 9\nproperty float x\nproperty float y\n"
+     b"property float z\nend_header\n" + b"\0" * 20, "truncated"),
     ("a.pcd", b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 2\nDATA ascii\n1 2 3\n4 x 6\n",
      "non-numeric"),
     ("n.ply", b"ply\nformat ascii 1.0\nelement face 0\nend_header\n", "no 'vertex'"),
@@ -159,6 +187,7 @@ def test_sensor_fit_check():
 def test_help_is_useful():
   r = run_cli(["-m", "streammos_jax.pipeline", "--help"], timeout=60)
   assert r.returncode == 0 and "--write-static" in r.stdout and "--rerun" in r.stdout and "KISS-ICP" in r.stdout
+  assert "--topic" in r.stdout and "--poses-topic" in r.stdout and "--write-bag" in r.stdout
 
 
 def test_bad_input_one_line_naming_the_file(tmp_path, tiny_root, capsys):

@@ -1,15 +1,20 @@
-"""Moving-object segmentation of your own scans, no poses needed.
+"""Moving-object segmentation of your own scans or ROS bags, no poses needed.
 
     python -m streammos_jax.pipeline SCANS --checkpoint ckpt/ --out OUT [--write-static] [--rerun run.rrd]
+    python -m streammos_jax.pipeline RECORDING.bag --topic /points --checkpoint ckpt/ --out OUT [--write-bag OUT.bag]
     streammos-pipeline SCANS --checkpoint ckpt/ --out OUT         (the same, after pip install)
 
 SCANS: a folder of .bin (KITTI float32 x, y, z, remission), .pcd or .ply scans in time order
 (natural sort of the names), or a SemanticKITTI sequence folder (velodyne/, poses.txt, calib.txt,
-labels/). Poses come from SCANS/poses.txt (with calib.txt's Tr, identity without one) when present;
-otherwise KISS-ICP estimates them and writes OUT/poses.txt and OUT/calib.txt (KITTI format).
-Writes OUT/predictions/<scan>.label (SemanticKITTI ids: 0 unknown, 9 static, 251 moving),
-with --write-static OUT/static/<scan> (the scan without moving points, same format), and
-OUT/summary.json (also printed as the last line). With labels/ the moving IoU is reported.
+labels/). RECORDING: a ROS 1 .bag, a ROS 2 bag folder (metadata.yaml with .db3 or .mcap) or a file
+in one; --topic names its sensor_msgs/PointCloud2 topic (the bag's topics are listed without it).
+Poses come from SCANS/poses.txt (with calib.txt's Tr, identity without one) or the bag's
+--poses-topic (nav_msgs/Odometry or tf) when given; otherwise KISS-ICP estimates them and writes
+OUT/poses.txt and OUT/calib.txt (KITTI format). Writes OUT/predictions/<scan>.label (SemanticKITTI
+ids: 0 unknown, 9 static, 251 moving; a bag's scans are named <sec>.<nanosec> by their header
+stamps, listed in OUT/stamps.txt), with --write-static OUT/static/<scan> (the scan without moving
+points; a bag's as .pcd), and OUT/summary.json (also printed as the last line). With labels/ the
+moving IoU is reported.
 """
 from __future__ import annotations
 
@@ -25,14 +30,23 @@ def parse_args(argv=None) -> argparse.Namespace:
   p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0],
                               epilog="\n".join(__doc__.splitlines()[1:]),
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("scans", metavar="SCANS",
-                 help="folder of .bin / .pcd / .ply scans, or a SemanticKITTI sequence")
+  p.add_argument("scans", metavar="SCANS|RECORDING",
+                 help="folder of .bin / .pcd / .ply scans, a SemanticKITTI sequence, or a ROS bag "
+                      "(.bag, ROS 2 folder, .db3, .mcap)")
+  p.add_argument("--topic", default=None, help="a bag's sensor_msgs/PointCloud2 topic, e.g. /points")
+  p.add_argument("--poses-topic", default=None, metavar="TOPIC",
+                 help="a bag's nav_msgs/Odometry or tf topic to take the poses from "
+                      "(default: KISS-ICP)")
+  p.add_argument("--write-bag", default=None, metavar="OUT.bag|OUT_DIR",
+                 help="write the labelled clouds as PointCloud2 with a 'label' field: OUT.bag is ROS 1, "
+                      "another path a ROS 2 bag folder (MCAP when the input is, else sqlite3)")
   p.add_argument("--checkpoint", default="ckpt", help="workdir written by train.py (default: ckpt)")
   p.add_argument("--out", required=True, help="output folder")
   p.add_argument("--config", default=None, help="config file to use instead of the checkpoint's own")
   p.add_argument("--stage", type=int, default=None, choices=(1, 2), help="default: the newest stage")
   p.add_argument("--poses", default="auto", choices=("auto", "file", "kiss-icp"),
-                 help="auto: SCANS/poses.txt when present, else KISS-ICP; kiss-icp: always estimate "
+                 help="auto: SCANS/poses.txt or --poses-topic when given, else KISS-ICP; file: require "
+                      "them; kiss-icp: always estimate "
                       "(and report the ATE against poses.txt when there is one)")
   p.add_argument("--odometry-max-range", type=float, default=100.0, metavar="M",
                  help="KISS-ICP max range in m (its voxel size is 1/100 of it; default 100)")
@@ -60,18 +74,29 @@ def main(argv=None) -> int:
   enable_compilation_cache()
   try:
     from streammos_jax.checkpoint.loading import load_model
-    from streammos_jax.pipeline.runner import run_pipeline
+    from streammos_jax.pipeline import bag
+    from streammos_jax.pipeline.runner import check_write_bag, run_pipeline
     from streammos_jax.pipeline.source import open_folder
-    folder = open_folder(args.scans)   # bad input stops here, before the checkpoint is loaded
+    warn = lambda msg: print(msg, file=sys.stderr, flush=True)
+    # Bad input stops here, before the checkpoint is loaded.
+    if bag.is_bag(args.scans):
+      folder = bag.open_bag(args.scans, args.topic, args.poses_topic, warn=warn)
+    else:
+      if args.topic or args.poses_topic:
+        raise errors.DataError(f"{args.scans}: --topic / --poses-topic are for ROS bags, and this is "
+                               f"not one (.bag, .db3, .mcap or a folder with metadata.yaml)")
+      folder = open_folder(args.scans)
+    check_write_bag(folder, args.write_bag)
     config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage)
     config_lib.apply_overrides(config, args.set)
     summary = run_pipeline(folder, config, variables, args.out,
                            config_name=str(config.name),
                            poses_mode=args.poses, write_static=args.write_static, rerun_path=args.rerun,
+                           write_bag=args.write_bag,
                            variant=args.variant, tta=args.tta, progress=not args.no_progress,
                            odometry_max_range=args.odometry_max_range,
                            odometry_thin_ground=args.odometry_thin_ground,
-                           warn=lambda msg: print(msg, file=sys.stderr, flush=True))
+                           warn=warn)
   except errors.USER_ERRORS as e:
     print(f"error: {e}", file=sys.stderr)
     return 1

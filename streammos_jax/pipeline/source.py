@@ -4,6 +4,11 @@ SCANS is either a SemanticKITTI sequence folder (velodyne/, and maybe poses.txt,
 labels/) or a plain folder of .bin / .pcd / .ply files (one format; a poses.txt beside them is
 used too). Files are ordered by natural sort of their names (scan_2 before scan_10).
 `folder_frames` streams such a folder as Frames for the Segmenter.
+
+A recording, as the pipeline's runner takes it, is a `ScanFolder` or a `pipeline.bag.BagRecording`:
+both have `path`, `names`, `num_points`, `has_intensity`, `label_files`, `format`, `static_ext`,
+`poses_origin`, `len()`, `scans()`, `sample(picks)`, `frames(poses)`, `given_poses()`,
+`missing_poses()` and `tr_4x4()`.
 """
 from __future__ import annotations
 
@@ -40,6 +45,37 @@ class ScanFolder:
   def stems(self) -> list[str]:
     """File names without extension, time order (the output files' names)."""
     return [os.path.splitext(os.path.basename(f))[0] for f in self.files]
+
+  names = stems
+
+  @property
+  def format(self) -> str:
+    return self.ext
+
+  @property
+  def static_ext(self) -> str:
+    """Format of the --write-static scans: the folder's own."""
+    return self.ext
+
+  @property
+  def poses_origin(self) -> str | None:
+    return self.poses_path
+
+  def missing_poses(self) -> DataError:
+    return DataError(f"{os.path.join(self.path, 'poses.txt')}: missing (needed by --poses file)")
+
+  def __len__(self) -> int:
+    return len(self.files)
+
+  def scans(self) -> Iterator[np.ndarray]:
+    """float32 [N, 4] of every scan, in time order."""
+    return (formats.read_points(f)[0] for f in self.files)
+
+  def sample(self, picks: list[int]) -> list[np.ndarray]:
+    return [formats.read_points(self.files[k])[0] for k in picks]
+
+  def frames(self, poses_Sx4x4: np.ndarray, keep_messages: dict | None = None) -> Iterator[Frame]:
+    return folder_frames(self, poses_Sx4x4)
 
   def tr_4x4(self) -> np.ndarray:
     """LiDAR-to-camera Tr of calib.txt, identity without one."""
