@@ -44,4 +44,10 @@ def get_config():
   c.stage2.decay_every_epochs = 2
   c.eval.voxel_size = (64.0 / 128, 64.0 / 128, 0.2)
   c.eval.tta = False                  # the one deviation switch off here: 4 flips cost 4x on this CPU
+  # The training recipe every CPU result was measured with (README, docs/RESULTS.md); the paper
+  # config has the authors' (README deviations table; tests/test_authors_training_parity.py).
+  c.model.bn_running_var = "biased"
+  c.model.scatter_ties = "split"
+  c.train.replicas = 1
+  c.train.epoch_steps = "drop_last"
   return c

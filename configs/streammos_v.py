@@ -83,9 +83,13 @@ def get_config() -> ml_collections.ConfigDict:
   c.model.acb_final_relu = True       # ACB ends with ReLU(out + x) [code]; False: out + x (paper eq. 2)
   c.model.grid_align_corners = True   # B2P / R2P: grid_sample(align_corners=True) at coord * scale [code]
   c.model.cell_rounding = "trunc"     # P2B / P2R cell index int(coord) [code]; "floor" drops (-1, 0)
+  c.model.bn_running_var = "unbiased" # BN running variance n/(n-1), PyTorch's [code]; "biased": flax's
+  c.model.scatter_ties = "all"        # P2B / P2R gradient: whole to every tied max [code]; "split": JAX's
 
   c.train = ml_collections.ConfigDict()
   c.train.batch_size = 6
+  c.train.replicas = 2                # their 2 GPUs of 3 [code]: OHEM / Lovasz per half batch (DDP); 1: one pool
+  c.train.epoch_steps = "authors"     # ceil(ceil(N / replicas) / (batch / replicas)) [code]; "drop_last": N // batch
   c.train.epochs = 48.0              # float: a variant may train part of an epoch (configs/kitti_real.py)
   c.train.lr = 0.02
   c.train.init_from = ""             # stage 1 from another run's weights (training/warm_start.py); "": fresh

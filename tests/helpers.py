@@ -49,3 +49,15 @@ def fake_predictions(xyz, truth, movable, crop, rng, blobs=0):
     mov[near], raw[near] = 2, rng.integers(1, 3)
   raw[~seen], mov[~seen] = 0, 0
   return raw, mov
+
+
+def run_pipeline(args: list[str], capsys) -> tuple[int, dict | None, str]:
+  """The pipeline's main(args) in this process: (exit status, OUT/summary.json or None, stderr)."""
+  import json
+  from streammos_jax.pipeline.__main__ import main
+  rc = main([*args, "--no-progress"])
+  err = capsys.readouterr().err
+  out = args[args.index("--out") + 1] if "--out" in args else None
+  path = os.path.join(out, "summary.json") if out else None
+  summary = json.load(open(path)) if rc == 0 and path and os.path.isfile(path) else None
+  return rc, summary, err

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from conftest import sample_root
+from helpers import run_pipeline
 from streammos_jax.data import kitti_io
 from streammos_jax.pipeline import bag, bag_poses, formats, pointcloud2
 from streammos_jax.pipeline.__main__ import main
@@ -159,13 +160,7 @@ def _scans_and_poses(tiny_root: str, kind: str, num: int = 4):
   return scans, kitti_io.read_poses(seq)[:num], seq
 
 
-def _run(args: list[str], capsys) -> tuple[int, dict | None, str]:
-  rc = main([*args, "--no-progress"])
-  err = capsys.readouterr().err
-  out = args[args.index("--out") + 1] if "--out" in args else None
-  path = os.path.join(out, "summary.json") if out else None
-  summary = json.load(open(path)) if rc == 0 and path and os.path.isfile(path) else None
-  return rc, summary, err
+_run = run_pipeline
 
 
 # ----------------------------------------------------------------------------- decoding (no model)
@@ -247,13 +242,15 @@ def test_tf_tree_and_odometry_extrinsic_give_the_lidar_pose(tiny_root, tmp_path)
 
 # ----------------------------------------------------------------------------- the pipeline on bags
 
-@pytest.fixture(scope="module", params=["tiny", "real"])
-def bag_runs(request, stage1_workdir, tiny_root, tmp_path_factory):
+@pytest.fixture(scope="module")
+def bag_runs(stage1_workdir, tiny_root, tmp_path_factory):
   """The same scans as a .bin folder and as three bags (ROS 1 Velodyne, ROS 2 sqlite3 Ouster,
-  ROS 2 MCAP Velodyne with --write-bag), all with the poses the bags' Odometry gives."""
-  scans, poses, seq = _scans_and_poses(tiny_root, request.param, 4 if request.param == "real" else 6)
-  base = tmp_path_factory.mktemp(f"bags_{request.param}")
-  extra = ["--set", REAL_POINTS] if request.param == "real" else []
+  ROS 2 MCAP Velodyne with --write-bag), all with the poses the bags' Odometry gives: 4 scans of
+  the real sample, or the 6 of the tiny synthetic sequence where the sample is absent (CI)."""
+  kind = "real" if REAL_SEQ else "tiny"
+  scans, poses, seq = _scans_and_poses(tiny_root, kind, 4 if kind == "real" else 6)
+  base = tmp_path_factory.mktemp(f"bags_{kind}")
+  extra = ["--set", REAL_POINTS] if kind == "real" else []
   bags = {"ros1": recording_bag(str(base / "velodyne.bag"), scans, poses, "velodyne"),
           "sqlite3": recording_bag(str(base / "ouster"), scans, poses, "ouster"),
           "mcap": recording_bag(str(base / "velodyne_mcap"), scans, poses, "velodyne", "mcap")}

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from conftest import TR_4x4, sample_root
-from helpers import run_cli
+from helpers import run_cli, run_pipeline
 from streammos_jax.data import kitti_io
 from streammos_jax.pipeline import formats, odometry, recording, sensor_fit
 from streammos_jax.pipeline.__main__ import main
@@ -27,14 +27,7 @@ needs_sample = pytest.mark.skipif(ROOT is None, reason="real SemanticKITTI sampl
 REAL_POINTS = "data.eval_points=131072"   # one padded size for every real run, so labels compare exactly
 
 
-def _run(args: list[str], capsys) -> tuple[int, dict | None, str]:
-  """main(args) in this process: (exit status, OUT/summary.json or None, stderr)."""
-  rc = main([*args, "--no-progress"])
-  err = capsys.readouterr().err
-  out = args[args.index("--out") + 1] if "--out" in args else None
-  path = os.path.join(out, "summary.json") if out else None
-  summary = json.load(open(path)) if rc == 0 and path and os.path.isfile(path) else None
-  return rc, summary, err
+_run = run_pipeline
 
 
 def _labels(out: str, stems) -> list[np.ndarray]:

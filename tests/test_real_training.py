@@ -200,6 +200,7 @@ def test_paper_network_loss_falls_on_one_real_window():
   c.data.augment.enabled = False
   c.model.dropout = 0.0
   c.train.batch_size = 1
+  c.train.replicas = 1                      # one sample: one loss pool
   c.model.scan_unroll = 1
   ds = SemanticKittiSequences(TRAIN_ROOT, ["01"], c)
   batch = stack_samples([ds.train_sample(ds.num_train_samples - 1, np.random.default_rng(0))])

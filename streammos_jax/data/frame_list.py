@@ -2,8 +2,9 @@
 
 Lines `SEQ FRAME COUNT` (COUNT, the frame's moving points, is not used); blank lines are
 skipped. With `data.train_frame_list = "authors"` stage 1 on SemanticKITTI trains only on runs
-whose newest frame is listed, as the released code does [code]. (Their loader also drops the
-unlisted frames from the history; here the past frames of a window stay the true neighbours.)
+whose newest frame is listed, as the released code does [code]. The past frames of a window stay
+the true neighbours, listed or not, in theirs too (their history is built before the list is
+applied: data_StreamMOS.py:96-153, 239-279 at b5c890ab).
 The list names real KITTI frames, so it is not applied to simulated data.
 """
 from __future__ import annotations

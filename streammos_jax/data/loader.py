@@ -3,6 +3,8 @@
 Sample order in epoch e is a permutation seeded by (seed, e); the sample at position j of that
 epoch gets the augmentation rng seeded by (seed, e, j). Batch `step` therefore depends only on
 (seed, step): a loader started at start_step yields exactly what a continuous run yields there.
+An epoch has `epoch_steps(...)` batches (`train.epoch_steps`); when they need more samples than
+there are, the permutation wraps around (the last batch is filled from the epoch's start).
 """
 from __future__ import annotations
 
@@ -19,7 +21,23 @@ BATCH_KEYS = {"feats_TxFxPx7": "feats_BxTxFxPx7", "valid_TxFxP": "valid_BxTxFxP"
               "mos_TxP": "mos_BxTxP", "movable_TxP": "movable_BxTxP",
               "coords_TxFxPx4": "coords_BxTxFxPx4"}
 
+EPOCH_STEPS = ("authors", "drop_last")
+
 _WORKER_DATASET = None
+
+
+def epoch_steps(num_samples: int, batch_size: int, rule: str = "drop_last", replicas: int = 1) -> int:
+  """Steps per epoch. 'authors': ceil(ceil(N / replicas) / (batch / replicas)), their
+  DistributedSampler (padded) and DataLoader(drop_last=False) on `replicas` GPUs of batch /
+  replicas each (8,379 / 2 / 3 -> 1,397); 'drop_last' (ours): N // batch. At least 1."""
+  if rule == "drop_last":
+    return max(1, num_samples // batch_size)
+  if rule == "authors":
+    if batch_size % replicas:
+      raise ValueError(f"batch {batch_size} does not split into train.replicas={replicas} parts")
+    per_rank = -(-num_samples // replicas)
+    return max(1, -(-per_rank // (batch_size // replicas)))
+  raise ValueError(f"train.epoch_steps={rule!r}; expected one of {EPOCH_STEPS}")
 
 
 def _init_worker(dataset) -> None:
@@ -41,7 +59,7 @@ class TrainLoader:
 
   def __init__(self, dataset, batch_size: int, seed: int, start_step: int = 0,
                num_workers: int | None = None, prefetch: int | None = None,
-               backend: str = "thread"):
+               backend: str = "thread", steps_rule: str = "drop_last", replicas: int = 1):
     if dataset.num_train_samples == 0:
       raise ValueError("TrainLoader: the dataset has no training samples")
     self.dataset = dataset
@@ -52,7 +70,7 @@ class TrainLoader:
     self.num_workers = max(1, int(num_workers if num_workers is not None else cfg.num_workers))
     self.prefetch = max(1, int(prefetch if prefetch is not None else cfg.prefetch))
     self.num_samples = dataset.num_train_samples
-    self.steps_per_epoch = max(1, self.num_samples // self.batch_size)
+    self.steps_per_epoch = epoch_steps(self.num_samples, self.batch_size, steps_rule, replicas)
     self.wait_seconds = 0.0
     if backend == "thread":
       self._pool = cf.ThreadPoolExecutor(self.num_workers, thread_name_prefix="loader")

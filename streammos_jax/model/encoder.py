@@ -37,6 +37,8 @@ class MVELayer(nn.Module):
   align_corners: bool = False   # B2P / R2P convention (projections.py)
   rounding: str = "floor"       # P2B / P2R cell index (projections.py)
   acb_final_relu: bool = False  # ACB output ReLU(out + x) (authors) or out + x (ours)
+  bn_unbiased: bool = True      # BN running variance: PyTorch's unbiased (authors) or flax's
+  scatter_ties: str = "split"   # P2B / P2R gradient at tied maxima (projections.py)
 
   @nn.compact
   def __call__(self, bev_in_BxHxWxC: jax.Array, bev_in_coords_BxPx2: jax.Array,
@@ -49,11 +51,12 @@ class MVELayer(nn.Module):
     ho, wo = (h + 1) // 2, (w + 1) // 2
     rh, rw = self.rv_hw
     gather = lambda g, c: gather_from_grid(g, c, self.align_corners)
-    scatter = lambda f, c, h_, w_: scatter_to_grid(f, c, valid_BxP, h_, w_, self.rounding)
+    scatter = lambda f, c, h_, w_: scatter_to_grid(f, c, valid_BxP, h_, w_, self.rounding,
+                                                   self.scatter_ties)
     bev = None
     if self.views != "rv":
       bev = ConvStage(self.width, 2, self.bev_blocks, self.acb_kernel, self.acb_final_relu,
-                      name="bev")(bev_in_BxHxWxC, train)
+                      self.bn_unbiased, name="bev")(bev_in_BxHxWxC, train)
       if self.views == "bev":
         return bev, gather(bev, bev_out_coords_BxPx2)
     if self.views == "series":
@@ -62,7 +65,8 @@ class MVELayer(nn.Module):
       pts = gather(bev_in_BxHxWxC, bev_in_coords_BxPx2)
     self.sow("intermediates", "bev_points_BxPxC", pts)
     rv = scatter(pts, rv_coords_BxPx2, rh, rw)
-    rv = ConvStage(self.width, 1, self.rv_blocks, None, name="rv")(rv, train)
+    rv = ConvStage(self.width, 1, self.rv_blocks, None, bn_unbiased=self.bn_unbiased,
+                   name="rv")(rv, train)
     rv_pts = gather(rv, rv_coords_BxPx2)
     self.sow("intermediates", "rv_points_BxPxC", rv_pts)
     back = scatter(rv_pts, bev_out_coords_BxPx2, ho, wo)

@@ -9,6 +9,9 @@ authors' conventions and ours:
 - bilinear interpolation (B2P / R2P): align_corners=True (authors: `grid_sample(align_corners=
   True)` at coord, so pixel i's value sits at coordinate i) or False (ours: at the cell centre
   i + 0.5, `grid_sample(align_corners=False)`).
+A third (`model.scatter_ties`) sets the scatters' gradient where several points of a cell hold
+its maximum: 'all' (authors: their VoxelMaxPool kernel gives each of them the whole cell
+gradient) or 'split' (JAX's `segment_max` / `.at[].max`: shared evenly among them).
 Neighbours outside the grid contribute zero (`padding_mode='zeros'`). Deformable attention
 always samples with centres at i + 0.5 (Deformable DETR's convention, the same in both).
 
@@ -18,6 +21,7 @@ the full grid).
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Tuple
 
@@ -54,6 +58,37 @@ def rv_coords(xyz_Px3: jax.Array, sensor, h: int, w: int) -> jax.Array:
 
 
 ROUNDINGS = ("trunc", "floor")
+TIES = ("all", "split")
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _segment_max_all_ties(feats_PxC: jax.Array, seg_P: jax.Array, num_segments: int) -> jax.Array:
+  """`segment_max` whose gradient goes whole to every point equal to its segment's maximum."""
+  return jax.ops.segment_max(feats_PxC, seg_P, num_segments=num_segments)
+
+
+def _all_ties_fwd(feats_PxC, seg_P, num_segments):
+  out = jax.ops.segment_max(feats_PxC, seg_P, num_segments=num_segments)
+  return out, (feats_PxC, seg_P, out)
+
+
+def _all_ties_bwd(num_segments, res, g_SxC):
+  feats_PxC, seg_P, out = res
+  hit_PxC = feats_PxC == jnp.take(out, seg_P, axis=0)
+  return jnp.where(hit_PxC, jnp.take(g_SxC, seg_P, axis=0), 0.0).astype(feats_PxC.dtype), None
+
+
+_segment_max_all_ties.defvjp(_all_ties_fwd, _all_ties_bwd)
+
+
+def segment_max(feats_PxC: jax.Array, seg_P: jax.Array, num_segments: int,
+                ties: str = "split") -> jax.Array:
+  """jax.ops.segment_max with the tie gradient `ties` (module docstring); empty segments -inf."""
+  if ties == "split":
+    return jax.ops.segment_max(feats_PxC, seg_P, num_segments=num_segments)
+  if ties == "all":
+    return _segment_max_all_ties(feats_PxC, seg_P, num_segments)
+  raise ValueError(f"model.scatter_ties={ties!r}; expected one of {TIES}")
 
 
 def cell_index(coords_Px2: jax.Array, valid_P: jax.Array, h: int, w: int,
@@ -74,7 +109,7 @@ def cell_index(coords_Px2: jax.Array, valid_P: jax.Array, h: int, w: int,
 
 
 def scatter_max(feats_PxC: jax.Array, cell_P: jax.Array, valid_P: jax.Array,
-                num_cells: int) -> jax.Array:
+                num_cells: int, ties: str = "split") -> jax.Array:
   """P2B / P2R: per-cell max over the points in it -> [num_cells, C]; empty cells are 0.
 
   Points with valid_P False or cell_P outside [0, num_cells) are dropped (routed to a spare
@@ -82,7 +117,7 @@ def scatter_max(feats_PxC: jax.Array, cell_P: jax.Array, valid_P: jax.Array,
   """
   ok = valid_P & (cell_P >= 0) & (cell_P < num_cells)
   seg = jnp.where(ok, cell_P, num_cells)
-  out = jax.ops.segment_max(feats_PxC, seg, num_segments=num_cells + 1)[:num_cells]
+  out = segment_max(feats_PxC, seg, num_cells + 1, ties)[:num_cells]
   return jnp.where(jnp.isneginf(out), jnp.zeros((), out.dtype), out)
 
 
@@ -129,19 +164,19 @@ def bilinear_gather(grid_HxWxC: jax.Array, coords_Px2: jax.Array,
 
 
 def scatter_to_grid(feats_BxPxC: jax.Array, coords_BxPx2: jax.Array, valid_BxP: jax.Array,
-                    h: int, w: int, rounding: str = "floor") -> jax.Array:
+                    h: int, w: int, rounding: str = "floor", ties: str = "split") -> jax.Array:
   """Batched P2B / P2R: -> [B, h, w, C] (one segment_max over the batch with cell offsets)."""
   b, p, c = feats_BxPxC.shape
   cell_BxP = cell_index(coords_BxPx2, valid_BxP, h, w, rounding)
   offs = (jnp.arange(b, dtype=jnp.int32) * (h * w))[:, None]
   flat_cell = jnp.where(cell_BxP >= 0, cell_BxP + offs, -1).reshape(b * p)
-  out = scatter_max(feats_BxPxC.reshape(b * p, c), flat_cell, flat_cell >= 0, b * h * w)
+  out = scatter_max(feats_BxPxC.reshape(b * p, c), flat_cell, flat_cell >= 0, b * h * w, ties)
   return out.reshape(b, h, w, c)
 
 
 def scatter_frames_to_grid(feats_BxFxPxC: jax.Array, coords_BxFxPx2: jax.Array,
                            valid_BxFxP: jax.Array, h: int, w: int,
-                           rounding: str = "floor") -> jax.Array:
+                           rounding: str = "floor", ties: str = "split") -> jax.Array:
   """P2B of F frames into one map [B, h, w, F*C] (frame f in channels f*C:(f+1)*C).
 
   One scatter-max into (cell, frame) segments, written in the map's own layout (no per-frame
@@ -154,8 +189,12 @@ def scatter_frames_to_grid(feats_BxFxPxC: jax.Array, coords_BxFxPx2: jax.Array,
   seg = (jnp.arange(b, dtype=jnp.int32)[:, None, None] * (h * w) + cell_BxFxP) * nf + \
       jnp.arange(nf, dtype=jnp.int32)[None, :, None]
   seg = jnp.where(cell_BxFxP >= 0, seg, b * h * w * nf).reshape(-1)
-  start = jnp.zeros((b * h * w * nf + 1, c), feats_BxFxPxC.dtype)
-  out = start.at[seg].max(feats_BxFxPxC.reshape(-1, c), mode="drop")[:-1]
+  if ties == "split":
+    start = jnp.zeros((b * h * w * nf + 1, c), feats_BxFxPxC.dtype)
+    out = start.at[seg].max(feats_BxFxPxC.reshape(-1, c), mode="drop")[:-1]
+  else:   # the same values (features >= 0, empty cells 0); zeros carry no gradient
+    out = segment_max(feats_BxFxPxC.reshape(-1, c), seg, b * h * w * nf + 1, ties)[:-1]
+    out = jnp.where(out > 0, out, jnp.zeros((), out.dtype))
   return out.reshape(b, h, w, nf * c)
 
 

@@ -18,6 +18,10 @@ Parameter subtrees: 'point_encoder', 'mve1', 'mve2', 'layer3', 'fusion', 'decode
 'aux_x0', 'aux_x1', 'aux_mem', 'motion_head', 'movable_head' (head 2; stage 2 trains only this),
 'memory_embedding' (the learned initial memory, N(0, 1)).
 
+Dropout keep-masks (optional, for parity with recorded masks): a window may carry
+`keep_{motion,movable}_{in,mid}_BxPxC` (bool; see DROPOUT_KEYS), a batch of windows the same with
+`_BxTxPxC`; a head given its masks uses them in training instead of drawing from the rng.
+
 Extra model key (ours): `model.freeze_stage1` (default False). When True and train=True, all
 modules but 'movable_head' run in inference mode (running BN statistics, no dropout): the stage-2
 setting where the stage-1 network is frozen. Only head 2's batch statistics then change.
@@ -30,6 +34,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from streammos_jax.model.batch_norm import unbiased
 from streammos_jax.model.blocks import ConvStage, PointEncoder, PointHead, batch_norm, conv
 from streammos_jax.model.encoder import MVELayer
 from streammos_jax.model.fusion import TemporalFusion
@@ -38,6 +43,9 @@ from streammos_jax.model.projections import (bev_coords, cell_index, gather_from
 from streammos_jax.model.resize import resize_align_corners
 
 Array = jax.Array
+# Window keys of given dropout keep-masks: (input of the head [B, P, C_in], last hidden [B, P, h1]).
+DROPOUT_KEYS = {"motion_head": ("keep_motion_in_BxPxC", "keep_motion_mid_BxPxC"),
+                "movable_head": ("keep_movable_in_BxPxC", "keep_movable_mid_BxPxC")}
 
 
 def _get(cfg, key: str, default):
@@ -52,13 +60,15 @@ class StreamMOS(nn.Module):
 
   @nn.compact
   def __call__(self, feats_BxFxPx7: Array, valid_BxFxP: Array, memory_BxHWxC: Optional[Array],
-               train: bool, coords_BxFxPx4: Optional[Array] = None
+               train: bool, coords_BxFxPx4: Optional[Array] = None,
+               dropout_keep: Optional[Dict[str, Tuple[Array, Array]]] = None
                ) -> Tuple[Dict[str, Array], Array]:
     """One window. `coords_BxFxPx4` (optional): the continuous full-resolution BEV (row, col)
     and range-view (row, col) of every point, as the data layer computes them on the host
     (`data.features.point_coords`, the authors' float32 formulas); without it they are computed
     here from x, y, z (XLA's arcsin / arctan2 differ from NumPy's by a few ulps, which can move
-    a point on a cell border into the next cell)."""
+    a point on a cell border into the next cell). `dropout_keep` (optional): {head name: its two
+    keep-masks} (DROPOUT_KEYS), used instead of random dropout."""
     m, s = self.model, int(self.grid.bev_size)
     b, nf, p, _ = feats_BxFxPx7.shape
     w1, w2, w3 = m.widths
@@ -70,10 +80,12 @@ class StreamMOS(nn.Module):
       memory_BxHWxC = jnp.broadcast_to(emb[None], (b, sm * sm, w3))
 
     conv_kw = conventions(m)
-    align, rounding = conv_kw["align_corners"], conv_kw["rounding"]
+    align, rounding, ties = conv_kw["align_corners"], conv_kw["rounding"], conv_kw["scatter_ties"]
+    ub = conv_kw["bn_unbiased"]
+    keep = dropout_keep or {}
 
     # Point-wise encoder, shared by all frames, then one S x S map per frame.
-    pe = PointEncoder(m.point_channels, name="point_encoder")(feats_BxFxPx7, valid_BxFxP, tr)
+    pe = PointEncoder(m.point_channels, ub, name="point_encoder")(feats_BxFxPx7, valid_BxFxP, tr)
     c0 = pe.shape[-1]
     xyz_all = feats_BxFxPx7[..., :3]
     rh, rw = int(self.sensor.rv_height), int(self.sensor.rv_width)
@@ -84,7 +96,7 @@ class StreamMOS(nn.Module):
       bev_all = coords_BxFxPx4[..., :2]
       rv0 = coords_BxFxPx4[:, 0, :, 2:]
     # Zero-start scatter of all frames at once: exact because `pe` >= 0 (it ends with a ReLU).
-    bev_BxSxSxFC = scatter_frames_to_grid(pe, bev_all, valid_BxFxP, s, s, rounding)
+    bev_BxSxSxFC = scatter_frames_to_grid(pe, bev_all, valid_BxFxP, s, s, rounding, ties)
 
     # Current frame's points carry features between views. Coordinates at lower resolutions are
     # the full-resolution ones times 1/2 and 1/4 (exact in floating point), as the authors do.
@@ -97,7 +109,7 @@ class StreamMOS(nn.Module):
         bev_BxSxSxFC, bev0, bev0 * 0.5, rv1, valid, tr)
     x1, rv_pts = MVELayer(w2, 2, 2, acb[1], m.views, (rh // 4, rw // 4), **conv_kw,
                           name="mve2")(x0, bev0 * 0.5, bev0 * 0.25, rv2, valid, tr)
-    f_t = ConvStage(w3, 2, 4, None, name="layer3")(x1, tr)
+    f_t = ConvStage(w3, 2, 4, None, bn_unbiased=ub, name="layer3")(x1, tr)
 
     h_t = TemporalFusion(m.fusion, _get(m, "fusion_layers", 2), m.heads, m.sample_points,
                          m.ffn, name="fusion")(f_t, memory_BxHWxC)
@@ -110,7 +122,7 @@ class StreamMOS(nn.Module):
     d = jnp.concatenate([x0, x1_up, h_up], axis=-1)
     for i, ch in enumerate(m.decoder):
       d = conv(ch, name=f"decoder{i}")(d)
-      d = nn.leaky_relu(batch_norm(tr, name=f"decoder{i}_bn")(d), 0.01)
+      d = nn.leaky_relu(batch_norm(tr, name=f"decoder{i}_bn", unbiased=ub)(d), 0.01)
     aux = jnp.stack([nn.Dense(3, name="aux_x0")(x0), nn.Dense(3, name="aux_x1")(x1_up),
                      nn.Dense(3, name="aux_mem")(h_up)], axis=1)
 
@@ -121,14 +133,15 @@ class StreamMOS(nn.Module):
     pts = jnp.concatenate([pe[:, 0], d_pts, rv_pts], axis=-1)
     pts = pts * valid[..., None].astype(pts.dtype)
     out = {
-        "motion_BxPx3": PointHead(tuple(m.head_hidden), 3, m.dropout, name="motion_head")(
-            pts, valid, tr),
+        "motion_BxPx3": PointHead(tuple(m.head_hidden), 3, m.dropout, ub, name="motion_head")(
+            pts, valid, tr, keep.get("motion_head")),
         "aux_Bx3xHxWx3": aux,
         "aux_cell_BxP": cell_index(bev0 * 0.5, valid, hh, ww, rounding),
     }
     if m.head2:
-      out["movable_BxPx3"] = PointHead(tuple(m.head_hidden), 3, m.dropout,
-                                       name="movable_head")(pts, valid, train)
+      out["movable_BxPx3"] = PointHead(tuple(m.head_hidden), 3, m.dropout, ub,
+                                       name="movable_head")(pts, valid, train,
+                                                            keep.get("movable_head"))
     return out, new_memory
 
 
@@ -136,11 +149,14 @@ def conventions(model_cfg) -> Dict[str, Any]:
   """The network's convention switches (README "Deviations"); defaults are the authors'.
 
   `model.grid_align_corners` (B2P / R2P sampling), `model.cell_rounding` ('trunc' | 'floor',
-  P2B / P2R cell index), `model.acb_final_relu` (ACB ends with ReLU(out + x)).
+  P2B / P2R cell index), `model.acb_final_relu` (ACB ends with ReLU(out + x)),
+  `model.bn_running_var` ('unbiased' | 'biased'), `model.scatter_ties` ('all' | 'split').
   """
   return {"align_corners": bool(_get(model_cfg, "grid_align_corners", True)),
           "rounding": str(_get(model_cfg, "cell_rounding", "trunc")),
-          "acb_final_relu": bool(_get(model_cfg, "acb_final_relu", True))}
+          "acb_final_relu": bool(_get(model_cfg, "acb_final_relu", True)),
+          "bn_unbiased": unbiased(str(_get(model_cfg, "bn_running_var", "unbiased"))),
+          "scatter_ties": str(_get(model_cfg, "scatter_ties", "all"))}
 
 
 def build_model(config) -> StreamMOS:
@@ -151,6 +167,13 @@ def _split_window(window) -> Tuple[Array, Array, Optional[Array]]:
   coords = window.get("coords_BxFxPx4")
   return (jnp.asarray(window["feats_BxFxPx7"], jnp.float32), jnp.asarray(window["valid_BxFxP"]),
           None if coords is None else jnp.asarray(coords, jnp.float32))
+
+
+def _dropout_keep(window) -> Optional[Dict[str, Tuple[Array, Array]]]:
+  """The window's given dropout keep-masks per head (DROPOUT_KEYS), or None."""
+  keep = {head: (window[a], window[b]) for head, (a, b) in DROPOUT_KEYS.items()
+          if a in window and b in window}
+  return keep or None
 
 
 def example_window(config, batch_size: int = 1) -> dict:
@@ -223,7 +246,8 @@ def stream_step(config, params, batch_stats, memory: Array, window, train: bool,
     if rng is None:
       rng = jax.random.PRNGKey(0)
     (out, mem), upd = model.apply(variables, feats, valid, memory, True, coords,
-                                  rngs={"dropout": rng}, mutable=["batch_stats"])
+                                  _dropout_keep(window), rngs={"dropout": rng},
+                                  mutable=["batch_stats"])
     return out, mem, upd["batch_stats"]
   out, mem = model.apply(variables, feats, valid, memory, False, coords)
   return out, mem, batch_stats
@@ -246,6 +270,9 @@ def stream_scan(config, params, batch_stats, memory: Array, windows, train: bool
         "valid_BxFxP": jnp.asarray(windows["valid_BxTxFxP"])}
   if windows.get("coords_BxTxFxPx4") is not None:   # host-computed coordinates (optional)
     xs["coords_BxFxPx4"] = jnp.asarray(windows["coords_BxTxFxPx4"], jnp.float32)
+  for key in (k for pair in DROPOUT_KEYS.values() for k in pair):   # given dropout masks
+    if windows.get(key.replace("_BxP", "_BxTxP")) is not None:
+      xs[key] = jnp.asarray(windows[key.replace("_BxP", "_BxTxP")])
   xs = {k: jnp.moveaxis(v, 1, 0) for k, v in xs.items()}
   if rng is None:
     rng = jax.random.PRNGKey(0)

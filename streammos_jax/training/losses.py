@@ -25,6 +25,7 @@ import numpy as np
 Array = jax.Array
 
 NUM_CLASSES = 3
+IGNORE_LABEL = 0   # the class every loss ignores (the authors' ignore_index=0 and Lovasz ignore=0)
 _EPS_K = 1e-4  # guards floor(top * n) against float rounding (n is an integer count)
 
 
@@ -158,7 +159,7 @@ def point_loss_parts(logits_PxC: Array, labels_P: Array, valid_P: Array, cfg_tra
   kind = _cfg(cfg_train, "loss", "ohem")
   if kind == "ohem":
     ce = ohem_ce(logits_PxC, labels_P, valid_P, top=_cfg(cfg_train, "ohem_top", 0.2),
-                 weight=_cfg(cfg_train, "ohem_weight", 4.0))
+                 weight=_cfg(cfg_train, "ohem_weight", 4.0), ignore=IGNORE_LABEL)
   elif kind == "weighted_ce":
     if class_weights_C is None:
       class_weights_C = _cfg(cfg_train, "class_weights", None)
@@ -171,7 +172,7 @@ def point_loss_parts(logits_PxC: Array, labels_P: Array, valid_P: Array, cfg_tra
   lw = _cfg(cfg_train, "lovasz_weight", 3.0)
   if lw:
     probs_PxC = jax.nn.softmax(logits_PxC.astype(jnp.float32), axis=-1)
-    lov = lovasz_softmax(probs_PxC, labels_P, valid_P, ignore=0, classes="present")
+    lov = lovasz_softmax(probs_PxC, labels_P, valid_P, ignore=IGNORE_LABEL, classes="present")
   else:
     lov = jnp.zeros((), jnp.float32)
   return {"ce": ce, "lovasz": lov, "total": ce + lw * lov}
@@ -205,7 +206,8 @@ def stage1_loss(outputs: Mapping[str, Array], batch: Mapping[str, Array],
   current frame's valid points. All cells are valid; empty cells have target 0, so (as in the
   released code, where the BEV label is a dense map with ignore_index 0) they count as 0 in the
   OHEM mean and in its top-k count, and Lovasz ignores them.
-  Returns (loss, parts) with parts: point, point_ce, point_lovasz, aux_x0, aux_x1, aux_mem, aux.
+  Returns (loss, parts) with parts: point, point_ce, point_lovasz, aux_x0, aux_x1, aux_mem (each
+  also with _ce and _lovasz), aux.
   """
   logits_BxPx3 = outputs["motion_BxPx3"]
   labels_BxP = batch["mos_BxP"].astype(jnp.int32)
@@ -222,8 +224,10 @@ def stage1_loss(outputs: Mapping[str, Array], batch: Mapping[str, Array],
   for i in range(n_aux):
     name = AUX_NAMES[i] if i < len(AUX_NAMES) else str(i)
     logits_NxC = aux_Bx3xHxWx3[:, i].reshape(b * h * w, c)
-    li = point_loss(logits_NxC, target_N, cells_valid_N, cfg_train)
+    aux_i = point_loss_parts(logits_NxC, target_N, cells_valid_N, cfg_train)
+    li = aux_i["total"]
     parts[f"aux_{name}"] = li
+    parts[f"aux_{name}_ce"], parts[f"aux_{name}_lovasz"] = aux_i["ce"], aux_i["lovasz"]
     aux_total = aux_total + li
   parts["aux"] = aux_total
   loss = pt["total"] + _cfg(cfg_train, "aux_weight", 1.0 / 3.0) * aux_total

@@ -81,8 +81,10 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
   for line in data.lines:
     print(line, flush=True)
   train_ds, val_ds = data.train, data.val
+  epoch_kw = {"steps_rule": config.train.epoch_steps, "replicas": config.train.replicas}
   loader_probe = TrainLoader(train_ds, config.train.batch_size, seed=config.seed, start_step=0,
-                             num_workers=config.data.num_workers, prefetch=config.data.prefetch)
+                             num_workers=config.data.num_workers, prefetch=config.data.prefetch,
+                             **epoch_kw)
   steps_per_epoch = loader_probe.steps_per_epoch
   loader_probe.close()
   total_steps = _plan(config, steps_per_epoch)
@@ -111,7 +113,8 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
   state = jax.device_put(state, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
 
   loader = TrainLoader(train_ds, config.train.batch_size, seed=config.seed, start_step=start_step,
-                       num_workers=config.data.num_workers, prefetch=config.data.prefetch)
+                       num_workers=config.data.num_workers, prefetch=config.data.prefetch,
+                       **epoch_kw)
   best_iou, last_iou = -1.0, None
   bar = tqdm(total=total_steps, initial=start_step, disable=not progress, desc=f"stage {stage}",
              dynamic_ncols=True)
