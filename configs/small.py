@@ -50,4 +50,5 @@ def get_config():
   c.model.scatter_ties = "split"
   c.train.replicas = 1
   c.train.epoch_steps = "drop_last"
+  c.data.sequence_start = "repeat"
   return c

@@ -44,6 +44,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.data.mix_sequences = ()             # its training sequences
   c.data.mix_fraction = 0.0             # share of every epoch's samples from mix_root (0: no mix)
   c.data.window_order = "newest_first"  # training windows as the authors feed them; "oldest_first": ours
+  c.data.sequence_start = "future"      # runs at frames 0..3 use the frames after them [code]; "repeat": ours
   c.data.num_workers = 4
   c.data.prefetch = 4
   c.data.augment = ml_collections.ConfigDict()

@@ -10,7 +10,9 @@ config) runs on the same inputs from the same converted weights (stage 2: plus t
 
 - loss terms (per window and head: CE/OHEM, Lovasz, head total, window total; the step total)
   within 1e-4 relative;
-- gradients within 1e-3 relative per tensor (||ours - theirs|| / ||theirs||);
+- gradients against the exact step (their step replayed in float64, `*_grad64.npz`): per tensor
+  within max(1e-3, 2 x their own float32 error), since their float32 gradients are themselves up
+  to 3.6e-3 from it; the issue's 1e-3 against their float32 gradients is a strict xfail;
 - parameters after the step and BN running statistics within 1e-5 (max |difference| over
   max(1, max |theirs|); num_batches_tracked has no counterpart here and is skipped);
 - the learning rate at every step of the paper run: float64 host values bit-equal to theirs,
@@ -18,7 +20,7 @@ config) runs on the same inputs from the same converted weights (stage 2: plus t
 The golden is one process of batch 1, so `train.replicas` is 1 here (their per-GPU pooling).
 `test_mutation_is_caught` changes one loss weight, the ignored label or the weight-decay set
 and asserts that the same comparison then fails. Skips where ../shared (the weights) is absent.
-Takes about 1.5 minutes on 2 CPU cores (two compiled paper-size steps of 3 windows of 20,000
+Takes about 3.5 minutes on 2 CPU cores (two compiled paper-size steps of 3 windows of 20,000
 points each).
 """
 from __future__ import annotations
@@ -261,32 +263,97 @@ def test_loss_terms(run):
   assert not bad, bad
 
 
-# Open differences (docs/RESULTS.md "Authors' training-step parity"): the point encoder's
-# gradients (stage 1) differ from theirs by 0.2-0.94 relative (cosine 0.93-0.98), and a few
-# dozen other tensors (BN biases and scales, channel attention, early convolutions) by 1e-3 to
-# 2.6e-3; the parameters after the step follow (lr (1 + momentum) x the gradient difference).
-OPEN_GRADIENTS = ("point_pre.",)
-GRAD_BOUND, PARAM_BOUND = 3e-3, 1e-4     # what the rest measures today (regression guards)
+# Float32 resolution. Their own float32 step differs from the same step computed in float64 (the
+# exact gradient, `authors_train_golden_stage*_grad64.npz`) by up to 3.6e-3 per tensor, 33 of 219
+# tensors above 1e-3, so no float32 implementation can meet 1e-3 against their float32 gradients.
+# Ours is therefore held against the exact gradient, with their float32 error as the yardstick:
+# per tensor within max(GRAD_TOL, FLOAT32_FACTOR x theirs). One tensor is exactly zero in exact
+# arithmetic (the point encoder's input-BN bias: a constant shift that the next BN removes); where
+# the exact norm is below ZERO_REL x the global norm, both float32 gradients must be below
+# ZERO_ABS x the global norm instead.
+FLOAT32_FACTOR, ZERO_REL, ZERO_ABS = 2.0, 1e-12, 1e-6
 
 
-def test_gradients_within_the_measured_bounds(run):
-  g = run["golden"]
-  errs = grad_errors(g, run["extras"]["grads"], run["stage"])
+def _exact(stage: int) -> dict:
+  with np.load(GOLDEN.format(f"{stage}_grad64"), allow_pickle=False) as z:
+    return {k: z[k] for k in z.files}
+
+
+def _torch_grads(g: dict, grads, stage: int) -> dict[str, np.ndarray]:
+  """{canonical torch name: our gradient in torch layout} for every tensor with a golden gradient."""
+  aliases = json.loads(str(g["meta/json"]))["aliases"]
+  out = {}
+  for tkey, ours, kind in _rules(stage):
+    name = aliases.get(tkey, tkey)
+    if ours.startswith("params/") and f"grad/{name}" in g:
+      out[name] = _torch_layout(_leaf(grads, ours[len("params/"):]), kind, g[f"grad/{name}"].shape)
+  return out
+
+
+def exact_errors(g: dict, exact: dict, grads, stage: int) -> dict[str, tuple[float, float]]:
+  """{torch name: (ours, theirs)}: each float32 gradient's ||g - exact|| / ||exact||, or, for a
+  tensor whose exact gradient is zero (ZERO_REL), ||g|| / global norm (both marked negative)."""
+  norm = float(exact["grad_norm"])
+  errs = {}
+  for name, mine in _torch_grads(g, grads, stage).items():
+    ref = exact[f"grad64/{name}"].astype(np.float64)
+    theirs = g[f"grad/{name}"].astype(np.float64)
+    if np.linalg.norm(ref) < ZERO_REL * norm:
+      errs[name] = (-np.linalg.norm(mine) / norm, -np.linalg.norm(theirs) / norm)
+    else:
+      d = lambda a: float(np.linalg.norm(a - ref) / np.linalg.norm(ref))
+      errs[name] = (d(mine), d(theirs))
+  return errs
+
+
+def test_gradients_against_the_exact_step(run):
+  """Every gradient as close to the exact (float64) step as their own float32 step is, within
+  FLOAT32_FACTOR; and the global gradient norm within GRAD_TOL of theirs."""
+  g, stage = run["golden"], run["stage"]
+  exact = _exact(stage)
+  assert json.loads(str(exact["meta/json"]))["samples"] == json.loads(str(g["meta/json"]))["samples"]
+  assert abs(float(exact["loss/total"]) - float(g["loss/total"])) <= LOSS_TOL * float(g["loss/total"])
+  errs = exact_errors(g, exact, run["extras"]["grads"], stage)
   assert len(errs) == sum(k.startswith("grad/") for k in g)    # every tensor with a gradient
   ours_norm = float(run["metrics"]["grad_norm"])
   assert abs(ours_norm - float(g["grad_norm"])) <= GRAD_TOL * float(g["grad_norm"])
-  rest = {k: v for k, v in errs.items() if not k.startswith(OPEN_GRADIENTS)}
-  print(f"stage {run['stage']} worst gradient: {_worst(errs)}, without the point encoder: "
-        f"{_worst(rest)}, {sum(v > GRAD_TOL for v in errs.values())} above {GRAD_TOL}")
-  bad = {k: v for k, v in rest.items() if not v <= GRAD_BOUND}
+  zero = {k: v for k, v in errs.items() if v[0] < 0}
+  rel = {k: v for k, v in errs.items() if v[0] >= 0}
+  worst = max(rel, key=lambda k: rel[k][0])
+  worst_theirs = max(rel, key=lambda k: rel[k][1])
+  ratio = {k: o / max(GRAD_TOL, t) for k, (o, t) in rel.items()}
+  print(f"stage {stage} vs the exact step: ours worst {worst} {rel[worst][0]:.2e} (theirs "
+        f"{rel[worst][1]:.2e}); theirs worst {worst_theirs} {rel[worst_theirs][1]:.2e}; above "
+        f"{GRAD_TOL}: ours {sum(o > GRAD_TOL for o, _ in rel.values())}, theirs "
+        f"{sum(t > GRAD_TOL for _, t in rel.values())} of {len(rel)}; median ours "
+        f"{np.median([o for o, _ in rel.values()]):.1e} theirs "
+        f"{np.median([t for _, t in rel.values()]):.1e}; worst ratio {max(ratio.values()):.2f}; "
+        f"exactly-zero tensors {zero}")
+  bad = {k: rel[k] for k, r in ratio.items() if not r <= FLOAT32_FACTOR}
+  bad.update({k: v for k, v in zero.items() if not (-v[0] <= ZERO_ABS and -v[1] <= ZERO_ABS)})
   assert not bad, bad
 
 
-@pytest.mark.xfail(strict=True, reason="open: point-encoder gradients and ~30 tensors at 1e-3 to "
-                   "2.6e-3 (docs/RESULTS.md)")
+@pytest.mark.xfail(strict=True, reason="below float32 resolution: their own float32 step is up to "
+                   "3.6e-3 from the exact one (test_gradients_against_the_exact_step)")
 def test_gradients_meet_the_target(run):
+  """The issue's literal target: 1e-3 per tensor against their float32 gradients."""
   errs = grad_errors(run["golden"], run["extras"]["grads"], run["stage"])
   assert all(v <= GRAD_TOL for v in errs.values())
+
+
+def test_their_float32_step_misses_the_target_too():
+  """Why the literal target is out of reach: their float32 gradients against the exact step."""
+  g, exact = _golden(1), _exact(1)
+  norm = float(exact["grad_norm"])
+  errs = {}
+  for k in g:
+    if k.startswith("grad/"):
+      ref = exact["grad64/" + k[len("grad/"):]].astype(np.float64)
+      if np.linalg.norm(ref) >= ZERO_REL * norm:
+        errs[k] = float(np.linalg.norm(g[k] - ref) / np.linalg.norm(ref))
+  assert sum(v > GRAD_TOL for v in errs.values()) >= 10, errs
+  assert max(errs.values()) > 2 * GRAD_TOL
 
 
 def test_bn_statistics_after_the_step(run):
@@ -304,15 +371,18 @@ def test_bn_statistics_after_the_step(run):
   assert not bad, bad
 
 
+# The parameters after the step differ from theirs by lr (1 + momentum) x the gradient difference
+# (test_optimizer_step_on_their_gradients shows the rest is exact); measured worst below.
+PARAM_BOUND = 5e-5     # measured: 3.0e-5 (stage 1), 4.2e-5 (stage 2)
+
+
 def test_parameters_after_the_step_within_the_measured_bounds(run):
   g, new = run["golden"], run["state"]
   errs = {k: v for k, v in state_errors(g, new.params, new.batch_stats, run["stage"]).items()
           if k.startswith("param_after")}
   assert len(errs) == sum(k.startswith("param_after") for k in g)
-  rest = {k: v for k, v in errs.items() if OPEN_GRADIENTS[0] not in k}
-  print(f"stage {run['stage']} worst parameter after the step: {_worst(errs)}, without the "
-        f"point encoder: {_worst(rest)}")
-  assert not {k: v for k, v in rest.items() if not v <= PARAM_BOUND}
+  print(f"stage {run['stage']} worst parameter after the step: {_worst(errs)}")
+  assert not {k: v for k, v in errs.items() if not v <= PARAM_BOUND}
   assert float(run["metrics"]["lr"]) == np.float32(g["opt/lr"])
 
 

@@ -265,3 +265,38 @@ def test_loader_process_backend_matches_threads(ds):
   sync.close()
   for key in want:
     np.testing.assert_array_equal(got[key], want[key])
+
+
+def test_sequence_start_future_mirrors_the_run(tiny_root, tiny_config):
+  """`data.sequence_start='future'` (the authors' data_StreamMOS.py): runs also end on the first
+  frames, and there each window's "past" is the frames after it, stacked so that a newest-first
+  run starts at the run's own frame; 'repeat' (ours) keeps runs from frame T - 1 on."""
+  T, N = tiny_config.data.run_length, tiny_config.data.num_past_frames
+  need = T - 1 + N
+  cfg = tiny_config.copy_and_resolve_references()
+  cfg.data.sequence_start = "future"
+  fut = SemanticKittiSequences(tiny_root, ["00", "01", "02"], cfg)
+  rep = SemanticKittiSequences(tiny_root, ["00", "01", "02"], tiny_config)
+  lengths = {s: len(fut._seqs[s].indices) for s in fut.sequences}
+  assert all(n > need for n in lengths.values())
+  assert fut.num_train_samples == sum(lengths.values())
+  assert rep.num_train_samples == sum(n - T + 1 for n in lengths.values())
+  assert ("00", 0) in fut._runs and ("00", 0) not in rep._runs
+  for last in range(need):
+    positions, mirrored = fut.run_positions("00", last)
+    assert mirrored and positions == [last + k for k in range(T - 1, -1, -1)]
+    assert positions[-1] == last         # the window a newest-first run feeds first
+    assert [fut._history("00", positions[-1], n, True) for n in range(N + 1)] == \
+        list(range(last, last + N + 1))
+  assert fut.run_positions("00", need) == ([need - k for k in range(T - 1, -1, -1)], False)
+  assert rep.run_positions("00", 1) == ([max(1 - k, 0) for k in range(T - 1, -1, -1)], False)
+  # The scans a mirrored run reads: its frame and the T - 1 + N after it.
+  read = []
+  orig = fut._frame
+  fut._frame = lambda seq, idx: read.append(idx) or orig(seq, idx)
+  fut.train_sample(fut._runs.index(("00", 0)), np.random.default_rng(0))
+  assert sorted(set(read)) == list(range(0, need + 1))
+  with pytest.raises(ValueError, match="sequence_start"):
+    bad = tiny_config.copy_and_resolve_references()
+    bad.data.sequence_start = "past"
+    SemanticKittiSequences(tiny_root, ["00"], bad)

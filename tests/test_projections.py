@@ -124,3 +124,65 @@ def test_resize_align_corners():
                              atol=1e-6)   # corners aligned
   got4 = np.asarray(resize_align_corners(jnp.asarray(x[:, :4, :4]), 16, 16))
   np.testing.assert_allclose(got4, _np_resize_ac(x[:, :4, :4], 16, 16), atol=1e-5)
+
+
+def test_tie_rules_known_answer():
+  """'all' gives every point at its cell's maximum the whole cell gradient (the authors'
+  VoxelMaxPool), 'split' shares it evenly (JAX's); points below the maximum, dropped points and
+  empty cells get nothing. Both in the one-map and the per-frame scatter."""
+  import jax
+  from streammos_jax.model.projections import scatter_frames_to_grid
+  # 1 x 1 frame x 5 points x 1 channel on a 2 x 2 grid: cell (0, 0) holds 2.0 twice and 1.0,
+  # cell (1, 1) holds 3.0 alone, the last point is outside the grid.
+  f = jnp.asarray([2.0, 2.0, 1.0, 3.0, 5.0]).reshape(1, 1, 5, 1)
+  coords = jnp.asarray([[0.2, 0.3], [0.7, 0.1], [0.5, 0.5], [1.5, 1.2], [2.5, 0.5]]
+                       ).reshape(1, 1, 5, 2)
+  valid = jnp.ones((1, 1, 5), bool)
+  g = jnp.asarray([[10.0, 0.0], [0.0, 7.0]]).reshape(1, 2, 2, 1)
+  want = {"all": [10.0, 10.0, 0.0, 7.0, 0.0], "split": [5.0, 5.0, 0.0, 7.0, 0.0]}
+  for ties, expect in want.items():
+    for name, fn in [("frames", lambda x: scatter_frames_to_grid(x, coords, valid, 2, 2, "trunc", ties)),
+                     ("grid", lambda x: scatter_to_grid(x[:, 0], coords[:, 0], valid[:, 0], 2, 2,
+                                                        "trunc", ties))]:
+      out, vjp = jax.vjp(fn, f)
+      np.testing.assert_array_equal(np.asarray(out).reshape(-1), [2.0, 0.0, 0.0, 3.0])
+      np.testing.assert_allclose(np.asarray(vjp(g.astype(out.dtype))[0]).reshape(-1), expect,
+                                 err_msg=f"{ties} {name}")
+      grad_jit = jax.jit(lambda x: vjp(g)[0])(f)
+      np.testing.assert_allclose(np.asarray(grad_jit).reshape(-1), expect)
+
+
+def test_scatter_gradient_under_jit_behind_batch_norm():
+  """The scatter's gradient inside one jitted program whose features come from BN + ReLU (the
+  point encoder) equals the chain rule through the features computed apart. XLA:CPU recomputes
+  that cheap producer in more than one fusion, and the copies can differ in the last bit; a tie
+  rule that compares a recomputed copy with the scatter's maximum then drops points (projections.py,
+  "One copy of the features": once about 80 % of the point encoder's gradient in the paper step)."""
+  import jax
+  from streammos_jax.model.blocks import PointEncoder
+  from streammos_jax.model.projections import scatter_frames_to_grid
+  rs = np.random.RandomState(0)
+  n, size = 20000, 512
+  xyz = rs.uniform(-50, 50, (1, 3, n, 3)).astype(np.float32)
+  xyz[..., 2] = rs.uniform(-4, 2, (1, 3, n))
+  feats = jnp.asarray(np.concatenate([xyz, rs.uniform(0, 1, (1, 3, n, 4))], -1).astype(np.float32))
+  coords = (feats[..., :2] + 50.0) / 100.0 * size
+  valid = jnp.ones((1, 3, n), bool)
+  enc = PointEncoder(64)
+  v = enc.init(jax.random.PRNGKey(0), feats, valid, False)
+  r = jax.random.normal(jax.random.PRNGKey(1), (1, size, size, 192))
+
+  def encode(params):
+    return enc.apply({"params": params, "batch_stats": v["batch_stats"]}, feats, valid, True,
+                     mutable=["batch_stats"])[0]
+
+  for ties in ("all", "split"):
+    scatter = lambda x: jnp.sum(scatter_frames_to_grid(x, coords, valid, size, size, "trunc", ties) * r)
+    fused = jax.jit(jax.grad(lambda p: scatter(encode(p))))(v["params"])
+    x, pull = jax.vjp(jax.jit(encode), v["params"])
+    apart = pull(jax.grad(scatter)(x))[0]
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(fused), jax.tree_util.tree_leaves(apart)):
+      if "BatchNorm_0" in jax.tree_util.keystr(path) and "bias" in jax.tree_util.keystr(path):
+        continue   # exactly zero in exact arithmetic (the next BN removes a constant shift)
+      err = float(jnp.linalg.norm(a - b) / jnp.linalg.norm(b))
+      assert err < 2e-3, (ties, jax.tree_util.keystr(path), err)   # the bug: 0.2-0.6

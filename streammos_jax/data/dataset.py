@@ -3,7 +3,11 @@
 A window for frame t holds frames [t, t-1, ..., t-N] (N = data.num_past_frames) moved into frame
 t with inv(P_t) @ P_{t-n}; at a sequence start, missing predecessors repeat the earliest frame.
 A training sample is a run of T = data.run_length consecutive windows, oldest first, sharing one
-augmentation draw. Frames without a .label file are allowed (labels 0, has_labels False).
+augmentation draw. At a sequence start, `data.sequence_start` chooses between two rules for
+training runs (README deviations): 'repeat' (ours) starts runs at frame T - 1 and repeats the
+first frame for missing predecessors; 'future' (the authors', data_StreamMOS.py) also trains on
+frames 0 .. T-2+N, whose runs mirror time: windows at t, t+1, ..., each with the frames after it
+as its "past" ([t, t+1, ..., t+N]), stacked so that a newest-first run starts at frame t. Frames without a .label file are allowed (labels 0, has_labels False).
 
 Eval windows are the Segmenter's (`data.window.eval_window`, padded to a bucketed point count),
 built here from the sequence's files, with the current frame's labels added.
@@ -20,6 +24,9 @@ import numpy as np
 from streammos_jax.data import augment, features, kitti_io, label_maps
 from streammos_jax.data.frames import SequenceInfo, open_sequence
 from streammos_jax.data.window import ScanFrame, eval_pad_size, eval_window  # noqa: F401 (eval_pad_size: API)
+
+
+SEQUENCE_STARTS = ("repeat", "future")
 
 
 @dataclasses.dataclass
@@ -48,6 +55,9 @@ class SemanticKittiSequences:
     self.data_cfg = config.data
     self.num_past = int(config.data.num_past_frames)
     self.run_length = int(config.data.run_length)
+    self.sequence_start = str(config.data.get("sequence_start", "repeat"))
+    if self.sequence_start not in SEQUENCE_STARTS:
+      raise ValueError(f"data.sequence_start={self.sequence_start!r}; expected one of {SEQUENCE_STARTS}")
     self._seqs: dict[str, SequenceInfo] = {}
     for seq in sequences:
       seq = str(seq)
@@ -57,7 +67,8 @@ class SemanticKittiSequences:
     self._runs = []   # (seq, position of the newest window's frame)
     for s in self.sequences:
       n = len(self._seqs[s].indices)
-      first = min(self.run_length - 1, n - 1)
+      mirrored = self.sequence_start == "future" and n > self.run_length - 1 + self.num_past
+      first = 0 if mirrored else min(self.run_length - 1, n - 1)
       keep = None if run_frames is None else run_frames.get(s, set())
       self._runs.extend((s, p) for p in range(first, n)
                         if keep is None or self._seqs[s].indices[p] in keep)
@@ -190,10 +201,24 @@ class SemanticKittiSequences:
     out["has_labels"] = cur.sem_N is not None
     return out
 
+  def run_positions(self, seq: str, last: int) -> tuple[list[int], bool]:
+    """The windows' frame positions of the run ending at `last` (stacked oldest first) and
+    whether the run mirrors time (`data.sequence_start` 'future' at a sequence start)."""
+    n = len(self._seqs[seq].indices)
+    need = self.run_length - 1 + self.num_past
+    if self.sequence_start == "future" and last < need and n > need:
+      return [last + k for k in range(self.run_length - 1, -1, -1)], True
+    return [max(last - k, 0) for k in range(self.run_length - 1, -1, -1)], False
+
+  def _history(self, seq: str, p: int, n: int, forward: bool) -> int:
+    """Position of window p's n-th frame: p - n (the first frame repeated before the start), or
+    p + n in a mirrored run."""
+    return min(p + n, len(self._seqs[seq].indices) - 1) if forward else max(p - n, 0)
+
   def train_sample(self, i: int, rng: np.random.Generator) -> dict:
     """Run i: T consecutive training windows (oldest first) with one augmentation draw."""
     seq, last = self._runs[i]
-    positions = [max(last - k, 0) for k in range(self.run_length - 1, -1, -1)]
+    positions, forward = self.run_positions(seq, last)
     aug_cfg = self.data_cfg.augment
     geom, objects = None, []
     if aug_cfg.enabled:
@@ -203,22 +228,26 @@ class SemanticKittiSequences:
         if n_obj:
           s = self._seqs[seq]
           ref = self._frame(seq, s.indices[positions[-1]])
-          span = positions[-1] - max(positions[0] - self.num_past, 0)
+          span = max(abs(positions[-1] - self._history(seq, p, k, forward))
+                     for p in positions for k in range(self.num_past + 1))
           objects = augment.plan_copy_paste(
               self.object_bank, ref.xyz_Nx3, ref.sem_N, n_obj, self.grid,
               span * aug_cfg.copy_paste_frame_dt, rng, style=augment.PasteStyle.from_config(aug_cfg))
-    out = self._build_run(seq, positions, rng, geom, objects)
+    out = self._build_run(seq, positions, rng, geom, objects, forward)
     return {"feats_TxFxPx7": out["feats_FxPx7"], "valid_TxFxP": out["valid_FxP"],
             "mos_TxP": out["mos_P"], "movable_TxP": out["movable_P"],
             "coords_TxFxPx4": out["coords_FxPx4"]}
 
-  def _build_run(self, seq: str, positions: list[int], rng, geom, objects) -> dict:
-    """Training windows for the frames at `positions` (oldest first), stacked on a leading axis."""
+  def _build_run(self, seq: str, positions: list[int], rng, geom, objects,
+                 forward: bool = False) -> dict:
+    """Training windows for the frames at `positions` (oldest first), stacked on a leading axis;
+    `forward`: a mirrored run (`run_positions`)."""
     if rng is None:
       rng = np.random.default_rng()
     s = self._seqs[seq]
     ref_pos = positions[-1]
-    needed = sorted({max(p - n, 0) for p in positions for n in range(self.num_past + 1)})
+    needed = sorted({self._history(seq, p, n, forward) for p in positions
+                     for n in range(self.num_past + 1)})
     frames = {}
     for q in needed:
       fr = self._frame(seq, s.indices[q])
@@ -239,7 +268,7 @@ class SemanticKittiSequences:
     for w, p in enumerate(positions):
       inv_t = np.linalg.inv(s.poses_Sx4x4[s.indices[p]])
       for n in range(F):
-        q = max(p - n, 0)
+        q = self._history(seq, p, n, forward)
         xyz = frames[q][1]
         m = inv_t @ s.poses_Sx4x4[s.indices[q]]   # frame q -> window frame p
         if geom is not None and geom.order == "ours":
@@ -256,7 +285,7 @@ class SemanticKittiSequences:
     crop_hi = np.nextafter(np.asarray(self.grid.crop_max, np.float32), np.float32(-np.inf))
     for w, p in enumerate(positions):
       for n in range(F):
-        q = max(p - n, 0)
+        q = self._history(seq, p, n, forward)
         fr, _, rem, mos, mov, ind = frames[q]
         xyz, keep = placed[w, n]
         if keep.size == 0:

@@ -20,7 +20,7 @@ from streammos_jax.model.conv_grad import conv_general_dilated
 def batch_norm(train: bool, name: Optional[str] = None, unbiased: bool = True) -> BatchNorm:
   """BN with PyTorch's defaults; `unbiased`: PyTorch's running variance (batch_norm.py)."""
   return BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name,
-                   unbiased_running_var=unbiased)
+                   unbiased_running_var=unbiased, use_fast_variance=False)
 
 
 def dropout(x: jax.Array, rate: float, train: bool, keep: Optional[jax.Array] = None) -> jax.Array:

@@ -12,6 +12,16 @@ authors' conventions and ours:
 A third (`model.scatter_ties`) sets the scatters' gradient where several points of a cell hold
 its maximum: 'all' (authors: their VoxelMaxPool kernel gives each of them the whole cell
 gradient) or 'split' (JAX's `segment_max` / `.at[].max`: shared evenly among them).
+One copy of the features. The gradient of a max finds the points that hold a cell's maximum by
+comparing each point's feature with the cell's value for equality. Under `jit`, XLA:CPU may
+recompute the cheap elementwise producer of the features (the point encoder's BN and ReLU) in
+the scatter's fusion and again in the comparison's, and the two copies can round differently in
+the last bit; the comparison then fails and the point gets no gradient. A first 'all' rule that
+compared in the backward pass lost about 80 % of the point encoder's gradient through the
+scatter that way in the paper-size training step (`lax.optimization_barrier` does not help: XLA:CPU
+removes barriers before fusion). The 'all' rule now takes the comparison from the scatter itself
+(`_max_and_hits`); tests/test_projections.py has the case. JAX's own rule ('split') compares in
+its forward pass and was measured right in the same step.
 Neighbours outside the grid contribute zero (`padding_mode='zeros'`). Deformable attention
 always samples with centres at i + 0.5 (Deformable DETR's convention, the same in both).
 
@@ -61,6 +71,22 @@ ROUNDINGS = ("trunc", "floor")
 TIES = ("all", "split")
 
 
+def _max_and_hits(feats_PxC: jax.Array, seg_P: jax.Array, num_segments: int
+                  ) -> tuple[jax.Array, jax.Array]:
+  """Segment maxima [S, C] and the mask [P, C] of the points that hold them, from one scatter.
+
+  The scatter also writes every point's own value to a row of its own (module docstring, "One
+  copy of the features"), so the mask compares the values the scatter itself saw.
+  """
+  p = feats_PxC.shape[0]
+  both = jax.ops.segment_max(
+      jnp.concatenate([feats_PxC, feats_PxC], axis=0),
+      jnp.concatenate([seg_P, num_segments + jnp.arange(p, dtype=seg_P.dtype)]),
+      num_segments=num_segments + p)
+  out_SxC, own_PxC = both[:num_segments], both[num_segments:]
+  return out_SxC, own_PxC == jnp.take(out_SxC, seg_P, axis=0, mode="clip")
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
 def _segment_max_all_ties(feats_PxC: jax.Array, seg_P: jax.Array, num_segments: int) -> jax.Array:
   """`segment_max` whose gradient goes whole to every point equal to its segment's maximum."""
@@ -68,14 +94,14 @@ def _segment_max_all_ties(feats_PxC: jax.Array, seg_P: jax.Array, num_segments: 
 
 
 def _all_ties_fwd(feats_PxC, seg_P, num_segments):
-  out = jax.ops.segment_max(feats_PxC, seg_P, num_segments=num_segments)
-  return out, (feats_PxC, seg_P, out)
+  out, hit_PxC = _max_and_hits(feats_PxC, seg_P, num_segments)
+  return out, (hit_PxC, seg_P)
 
 
 def _all_ties_bwd(num_segments, res, g_SxC):
-  feats_PxC, seg_P, out = res
-  hit_PxC = feats_PxC == jnp.take(out, seg_P, axis=0)
-  return jnp.where(hit_PxC, jnp.take(g_SxC, seg_P, axis=0), 0.0).astype(feats_PxC.dtype), None
+  hit_PxC, seg_P = res
+  g_PxC = jnp.take(g_SxC, seg_P, axis=0, mode="clip")
+  return jnp.where(hit_PxC, g_PxC, jnp.zeros((), g_PxC.dtype)), None
 
 
 _segment_max_all_ties.defvjp(_all_ties_fwd, _all_ties_bwd)

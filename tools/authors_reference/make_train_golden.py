@@ -106,6 +106,51 @@ class DropoutRecorder:
         mod.register_forward_pre_hook(pre)
 
 
+class DropoutReplayer:
+  """Replaces torch.nn.functional.dropout while active, feeding back recorded keep-masks in call
+  order (DropoutRecorder's), with the same arithmetic, in the input's dtype."""
+
+  def __init__(self, torch, masks: list[tuple[str, np.ndarray]]):
+    self.torch, self.masks, self.i, self._orig = torch, masks, 0, None
+
+  def __enter__(self):
+    F = self.torch.nn.functional
+    self._orig = orig = F.dropout
+
+    def dropout(input, p=0.5, training=True, inplace=False):
+      if not training or p == 0.0:
+        return orig(input, p, training, inplace)
+      _, mask = self.masks[self.i]
+      self.i += 1
+      noise = self.torch.from_numpy(mask).to(input.dtype)
+      noise.div_(1.0 - p)
+      return input * noise
+    F.dropout = dropout
+    return self
+
+  def __exit__(self, *exc):
+    self.torch.nn.functional.dropout = self._orig
+
+
+class Float64:
+  """While active, `Tensor.float()` returns float64. Their code casts to float32 in three places
+  (the VoxelMaxPool wrapper, `pred_layer(...).float()`, Lovasz's `(labels == c).float()`), so with
+  a float64 model and batch this runs their whole step in float64. Nothing else changes: the
+  extensions compute cells from float32 coordinates (torch_ext.py), as before."""
+
+  def __init__(self, torch):
+    self.torch, self._orig = torch, None
+
+  def __enter__(self):
+    T = self.torch.Tensor
+    self._orig = T.float
+    T.float = lambda t, *a, **k: t.to(self.torch.float64)
+    return self
+
+  def __exit__(self, *exc):
+    self.torch.Tensor.float = self._orig
+
+
 # ------------------------------------------------------------------------------------ data
 
 def make_config(authors_src: str, stage: int, data_root: str, points: int, batch: int,
@@ -318,6 +363,7 @@ def run_stage(torch, args, stage: int) -> dict[str, np.ndarray]:
     model_module = importlib.import_module("models.StreamMOS" if stage == 1 else "models.StreamMOS_seg")
     backbone = importlib.import_module("networks.backbone")
     net, new_keys = build_model(torch, stage, pModel, args.weights, args.seed)
+    net64 = build_model(torch, stage, pModel, args.weights, args.seed)[0] if args.float64 else None
   finally:
     os.chdir(cwd)
     shutil.rmtree(wd, ignore_errors=True)
@@ -471,6 +517,36 @@ def run_stage(torch, args, stage: int) -> dict[str, np.ndarray]:
       "dropout_masks": [f"{t}:{n}" for t, n in enumerate(names)],
   }
   put("meta/json", np.asarray(json.dumps(meta, sort_keys=True)))
+  if net64 is not None:
+    out64 = float64_gradients(torch, net64, batch, drop.masks, set(grads))
+    out64["meta/json"] = np.asarray(json.dumps(
+        {"stage": stage, "authors_commit": AUTHORS_COMMIT, "torch": torch.__version__,
+         "threads": torch.get_num_threads(), "samples": info, "stored_as": "float32",
+         "computed_in": "float64", "loss_float32_step": float(loss.item())}, sort_keys=True))
+    return out, out64
+  return out, None
+
+
+def float64_gradients(torch, net, batch, masks, names: set[str]) -> dict[str, np.ndarray]:
+  """The same step (same weights, batch and dropout masks) in float64: the exact gradient that
+  float32 implementations (theirs and ours) approximate. Stored as float32 (rounding 6e-8)."""
+  net = net.to(torch.float64)
+  batch64 = {k: (v.to(torch.float64) if isinstance(v, torch.Tensor) and v.is_floating_point() else v)
+             for k, v in batch.items()}
+  net.train()
+  with Float64(torch), DropoutReplayer(torch, masks) as replay:
+    loss = net(batch64)
+    loss.backward()
+  assert replay.i == len(masks), (replay.i, len(masks))
+  out = {"loss/total": np.float64(loss.item())}
+  gsq = 0.0
+  for n, p in net.named_parameters():
+    if p.grad is not None:
+      assert n in names, n
+      out[f"grad64/{n}"] = p.grad.numpy().astype(np.float32)
+      gsq += float((p.grad ** 2).sum())
+  assert set(k[len("grad64/"):] for k in out if k.startswith("grad64/")) == names
+  out["grad_norm"] = np.float64(math.sqrt(gsq))
   return out
 
 
@@ -507,6 +583,8 @@ def main(argv=None):
   ap.add_argument("--full", action="store_true",
                   help="whole memories and whole parameters after the step (larger file)")
   ap.add_argument("--threads", type=int, default=1)
+  ap.add_argument("--no-float64", dest="float64", action="store_false",
+                  help="skip the float64 replay of the step (authors_train_golden_stage*_grad64.npz)")
   ap.add_argument("--suffix", default="", help="appended to the output file names")
   args = ap.parse_args(argv)
   samples = {1: args.sample1 or ["02/000009"], 2: args.sample2 or ["00/000009"]}
@@ -514,11 +592,16 @@ def main(argv=None):
   os.makedirs(args.out_dir, exist_ok=True)
   for stage in (args.stage or [1, 2]):
     args.samples = [tuple(s.split("/")) for s in samples[stage]]
-    out = run_stage(torch, args, stage)
+    out, out64 = run_stage(torch, args, stage)
     path = os.path.join(args.out_dir, f"authors_train_golden_stage{stage}{args.suffix}.npz")
     np.savez_compressed(path, **out)
     print(f"stage {stage}: loss {float(out['loss/total']):.6f}, grad norm {float(out['grad_norm']):.6f}, "
           f"{len(out)} arrays -> {path} ({os.path.getsize(path) / 2**20:.1f} MiB)")
+    if out64 is not None:
+      path64 = path[:-len(".npz")] + "_grad64.npz"
+      np.savez_compressed(path64, **out64)
+      print(f"stage {stage} float64: loss {float(out64['loss/total']):.9f}, grad norm "
+            f"{float(out64['grad_norm']):.6f} -> {path64} ({os.path.getsize(path64) / 2**20:.1f} MiB)")
 
 
 if __name__ == "__main__":
