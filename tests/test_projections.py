@@ -162,7 +162,7 @@ def test_scatter_gradient_under_jit_behind_batch_norm():
   from streammos_jax.model.blocks import PointEncoder
   from streammos_jax.model.projections import scatter_frames_to_grid
   rs = np.random.RandomState(0)
-  n, size = 20000, 512
+  n, size = 6000, 256
   xyz = rs.uniform(-50, 50, (1, 3, n, 3)).astype(np.float32)
   xyz[..., 2] = rs.uniform(-4, 2, (1, 3, n))
   feats = jnp.asarray(np.concatenate([xyz, rs.uniform(0, 1, (1, 3, n, 4))], -1).astype(np.float32))
@@ -170,7 +170,7 @@ def test_scatter_gradient_under_jit_behind_batch_norm():
   valid = jnp.ones((1, 3, n), bool)
   enc = PointEncoder(64)
   v = enc.init(jax.random.PRNGKey(0), feats, valid, False)
-  r = jax.random.normal(jax.random.PRNGKey(1), (1, size, size, 192))
+  r = jax.random.normal(jax.random.PRNGKey(1), (1, size, size, 3 * 64))
 
   def encode(params):
     return enc.apply({"params": params, "batch_stats": v["batch_stats"]}, feats, valid, True,

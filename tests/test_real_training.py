@@ -68,15 +68,20 @@ def test_paper_config_on_the_training_folder_says_what_is_missing():
   data = open_training_data(paper_config(), stage=1)
   text = "\n".join(data.lines)
   assert "train sequence(s) 04, 05, 07, 09 not found; using 00, 01, 02, 03, 06, 10" in text
-  # 00, 01, 02, 06, 10: all ten frames listed; 03: only frame 0 (a run needs 2 frames before it)
-  assert "11,284 frames listed, 51 of them in" in text and "40 training runs end on one" in text
-  assert data.train.num_train_samples == 40
+  # 00, 01, 02, 06, 10: all ten frames listed; 03: only frame 0. With the authors' sequence start
+  # (data.sequence_start="future") every listed frame ends a run, frames 0-3 with the frames after.
+  assert "11,284 frames listed, 51 of them in" in text and "51 training runs end on one" in text
+  assert data.train.num_train_samples == 51
   assert data.val is None and data.lines[2].endswith(
       "val sequence(s) 08 not found; in-training validation is skipped and the latest checkpoint is "
       "the one used")
   assert len(data.lines) == 3 and all("\n" not in line for line in data.lines)
   stage2 = open_training_data(paper_config(), stage=2)       # stage 2: every run, no frame list
-  assert stage2.train.num_train_samples == 6 * 8
+  assert stage2.train.num_train_samples == 6 * 10
+  repeat = paper_config()
+  repeat.data.sequence_start = "repeat"                     # ours: runs from frame T - 1 = 2 on
+  assert open_training_data(repeat, stage=1).train.num_train_samples == 40
+  assert open_training_data(repeat, stage=2).train.num_train_samples == 6 * 8
 
 
 @needs_train

@@ -128,6 +128,7 @@ def test_two_devices_match_one_device(tiny_root):
   from streammos_jax.training.train_step import create_state, jit_train_step, make_train_step, put_batch
   assert jax.device_count() == 2, jax.devices()
   c = tiny_train_config(tiny_root, 2)
+  c.data.run_length = 1     # one window: what is split across devices is the batch (half the compile)
   ds = SemanticKittiSequences(c.data.root, list(c.data.train_sequences), c)
   loader = TrainLoader(ds, c.train.batch_size, seed=c.seed, num_workers=1)
   batch = loader.make_batch(0)

@@ -55,7 +55,7 @@ class SemanticKittiSequences:
     self.data_cfg = config.data
     self.num_past = int(config.data.num_past_frames)
     self.run_length = int(config.data.run_length)
-    self.sequence_start = str(config.data.get("sequence_start", "repeat"))
+    self.sequence_start = str(config.data.sequence_start)
     if self.sequence_start not in SEQUENCE_STARTS:
       raise ValueError(f"data.sequence_start={self.sequence_start!r}; expected one of {SEQUENCE_STARTS}")
     self._seqs: dict[str, SequenceInfo] = {}

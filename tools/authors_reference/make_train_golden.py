@@ -87,12 +87,17 @@ class DropoutRecorder:
     def dropout(input, p=0.5, training=True, inplace=False):
       if not training or p == 0.0:
         return orig(input, p, training, inplace)
-      noise = self.torch.empty_like(input).bernoulli_(1.0 - p, generator=self.gen)
-      self.masks.append((self.current, noise.to(self.torch.bool).numpy().copy()))
+      noise = self.keep_mask(input, p)
       noise.div_(1.0 - p)
       return input * noise
     F.dropout = dropout
     return self
+
+  def keep_mask(self, input, p: float):
+    """A fresh keep-mask (float, input's shape and dtype), recorded."""
+    noise = self.torch.empty_like(input).bernoulli_(1.0 - p, generator=self.gen)
+    self.masks.append((self.current, noise.to(self.torch.bool).numpy().copy()))
+    return noise
 
   def __exit__(self, *exc):
     self.torch.nn.functional.dropout = self._orig
@@ -106,30 +111,18 @@ class DropoutRecorder:
         mod.register_forward_pre_hook(pre)
 
 
-class DropoutReplayer:
-  """Replaces torch.nn.functional.dropout while active, feeding back recorded keep-masks in call
-  order (DropoutRecorder's), with the same arithmetic, in the input's dtype."""
+class DropoutReplayer(DropoutRecorder):
+  """DropoutRecorder that feeds back recorded keep-masks in call order instead of drawing them,
+  with the same arithmetic, in the input's dtype."""
 
   def __init__(self, torch, masks: list[tuple[str, np.ndarray]]):
-    self.torch, self.masks, self.i, self._orig = torch, masks, 0, None
+    super().__init__(torch, seed=0)
+    self.recorded, self.i = masks, 0
 
-  def __enter__(self):
-    F = self.torch.nn.functional
-    self._orig = orig = F.dropout
-
-    def dropout(input, p=0.5, training=True, inplace=False):
-      if not training or p == 0.0:
-        return orig(input, p, training, inplace)
-      _, mask = self.masks[self.i]
-      self.i += 1
-      noise = self.torch.from_numpy(mask).to(input.dtype)
-      noise.div_(1.0 - p)
-      return input * noise
-    F.dropout = dropout
-    return self
-
-  def __exit__(self, *exc):
-    self.torch.nn.functional.dropout = self._orig
+  def keep_mask(self, input, p: float):
+    _, mask = self.recorded[self.i]
+    self.i += 1
+    return self.torch.from_numpy(mask).to(input.dtype)
 
 
 class Float64:
