@@ -7,7 +7,8 @@ augmentation draw. At a sequence start, `data.sequence_start` chooses between tw
 training runs (README deviations): 'repeat' (ours) starts runs at frame T - 1 and repeats the
 first frame for missing predecessors; 'future' (the authors', data_StreamMOS.py) also trains on
 frames 0 .. T-2+N, whose runs mirror time: windows at t, t+1, ..., each with the frames after it
-as its "past" ([t, t+1, ..., t+N]), stacked so that a newest-first run starts at frame t. Frames without a .label file are allowed (labels 0, has_labels False).
+as its "past" ([t, t+1, ..., t+N]), stacked so that a newest-first run starts at frame t.
+Frames without a .label file are allowed (labels 0, has_labels False).
 
 Eval windows are the Segmenter's (`data.window.eval_window`, padded to a bucketed point count),
 built here from the sequence's files, with the current frame's labels added.
@@ -67,8 +68,7 @@ class SemanticKittiSequences:
     self._runs = []   # (seq, position of the newest window's frame)
     for s in self.sequences:
       n = len(self._seqs[s].indices)
-      mirrored = self.sequence_start == "future" and n > self.run_length - 1 + self.num_past
-      first = 0 if mirrored else min(self.run_length - 1, n - 1)
+      first = 0 if self._mirrors_start(s) else min(self.run_length - 1, n - 1)
       keep = None if run_frames is None else run_frames.get(s, set())
       self._runs.extend((s, p) for p in range(first, n)
                         if keep is None or self._seqs[s].indices[p] in keep)
@@ -204,11 +204,14 @@ class SemanticKittiSequences:
   def run_positions(self, seq: str, last: int) -> tuple[list[int], bool]:
     """The windows' frame positions of the run ending at `last` (stacked oldest first) and
     whether the run mirrors time (`data.sequence_start` 'future' at a sequence start)."""
-    n = len(self._seqs[seq].indices)
-    need = self.run_length - 1 + self.num_past
-    if self.sequence_start == "future" and last < need and n > need:
+    if self._mirrors_start(seq) and last < self.run_length - 1 + self.num_past:
       return [last + k for k in range(self.run_length - 1, -1, -1)], True
     return [max(last - k, 0) for k in range(self.run_length - 1, -1, -1)], False
+
+  def _mirrors_start(self, seq: str) -> bool:
+    """Whether runs at `seq`'s start mirror time: 'future', and the frames after them exist."""
+    return (self.sequence_start == "future"
+            and len(self._seqs[seq].indices) > self.run_length - 1 + self.num_past)
 
   def _history(self, seq: str, p: int, n: int, forward: bool) -> int:
     """Position of window p's n-th frame: p - n (the first frame repeated before the start), or
