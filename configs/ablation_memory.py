@@ -7,6 +7,10 @@ The network with the short-term memory that trains fastest here: configs/small.p
 encoder (no RV, no ACB) with deformable temporal fusion, 1 epoch of batch 4 (98 steps, whatever
 T is; lr x0.1 after 70 % of it). A step at T = 8 costs about 8 / 3 of one at T = 3, so the table
 (5 trainings) took 31 min on the 2-core development CPU. Measured rows: docs/RESULTS.md.
+
+It is also the budget of "Does the memory work?" (docs/RESULTS.md), one change of the recipe per row:
+
+    python -m streammos_jax.experiments --table memory --config configs/ablation_memory.py --workdir runs/memory
 """
 from configs import small
 

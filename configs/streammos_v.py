@@ -78,6 +78,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.model.head_hidden = (96, 64)
   c.model.dropout = 0.2
   c.model.head2 = False               # movable head; stage 2 turns it on
+  c.model.aux_mem_next = False        # ours: a 4th aux head reads frame t's BEV labels off the memory entering it
   c.model.freeze_stage1 = False       # stage 2: all but the movable head in inference mode
   c.model.scan_unroll = None          # None: unrolled in training (fast convolution gradients on XLA:CPU)
   # Deviation switches (README "Deviations from the authors' code"); the defaults are the authors'.
@@ -105,6 +106,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.train.ohem_top = 0.2
   c.train.ohem_weight = 4.0
   c.train.aux_weight = 1.0 / 3.0
+  c.train.hide_past_frames = 0.0      # ours: share of training runs whose past frames are hidden (memory only)
   c.train.max_steps = -1              # >0 caps the number of steps (smoke runs)
   c.train.log_every = 20
   c.train.checkpoint_every = 500

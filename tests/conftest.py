@@ -22,12 +22,26 @@ def pytest_configure(config):
     os.environ["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=2").strip()
   import jax
   cache = os.environ.get("STREAMMOS_TEST_JAX_CACHE") or tempfile.mkdtemp(prefix="streammos-jax-cache-")
+  os.environ["STREAMMOS_TEST_JAX_CACHE"] = cache     # pytest-xdist's workers start later and share it
   os.environ["JAX_COMPILATION_CACHE_DIR"] = cache
   os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
   os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
   jax.config.update("jax_compilation_cache_dir", cache)
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
   jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+# With pytest-xdist (the README's `-n 2 --dist loadgroup`) every file runs on one worker, so its
+# module fixtures are built once; the files that hold a paper-size network (several GB each) share
+# one worker, so that two of them never run at once on this 24 GB machine.
+PAPER_SIZE_FILES = ("test_authors_parity.py", "test_authors_training_parity.py", "test_real_training.py",
+                    "test_real_table.py", "test_convert_torch.py")
+
+
+def pytest_collection_modifyitems(config, items):
+  for item in items:
+    name = os.path.basename(str(item.fspath))
+    item.add_marker(pytest.mark.xdist_group("paper_size" if name in PAPER_SIZE_FILES else name))
+
 
 # A realistic, non-identity LiDAR-to-camera transform (KITTI-like axes swap + offset).
 TR_4x4 = np.array([[0.0, -1.0, 0.0, -0.01],

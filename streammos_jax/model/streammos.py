@@ -123,8 +123,14 @@ class StreamMOS(nn.Module):
     for i, ch in enumerate(m.decoder):
       d = conv(ch, name=f"decoder{i}")(d)
       d = nn.leaky_relu(batch_norm(tr, name=f"decoder{i}_bn", unbiased=ub)(d), 0.01)
-    aux = jnp.stack([nn.Dense(3, name="aux_x0")(x0), nn.Dense(3, name="aux_x1")(x1_up),
-                     nn.Dense(3, name="aux_mem")(h_up)], axis=1)
+    aux_heads = [nn.Dense(3, name="aux_x0")(x0), nn.Dense(3, name="aux_x1")(x1_up),
+                 nn.Dense(3, name="aux_mem")(h_up)]
+    if _get(m, "aux_mem_next", False):
+      # Ours (memory research): frame t's BEV labels from the memory H_{t-1} alone, so that the
+      # fused memory must carry where the movers are into the next frame.
+      mem_in = memory_BxHWxC.reshape(b, sm, sm, w3)
+      aux_heads.append(nn.Dense(3, name="aux_mem_next")(resize_align_corners(mem_in, hh, ww)))
+    aux = jnp.stack(aux_heads, axis=1)
 
     # Point heads on [encoder feature, B2P(decoder), RV point feature of MVE 2].
     self.sow("intermediates", "decoder_out_BxHxWxC", d)

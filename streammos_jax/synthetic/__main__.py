@@ -1,4 +1,9 @@
-"""CLI: python -m streammos_jax.synthetic --out data/synthetic --preset small [--seed 0]."""
+"""CLI: python -m streammos_jax.synthetic --out data/synthetic --preset small [--seed 0].
+
+Presets (simulate.DATASETS): small (configs/small.py), small_memory (small's sensor and
+sequences with the "memory" movers: slow, stop-and-go and briefly occluded; write it to
+data/synthetic_memory), hdl64, livox, kitti.
+"""
 from __future__ import annotations
 
 import argparse
@@ -11,7 +16,10 @@ def main(argv: list[str] | None = None) -> int:
   ap = argparse.ArgumentParser(prog="python -m streammos_jax.synthetic",
                                description="Write simulated LiDAR sequences in SemanticKITTI layout.")
   ap.add_argument("--out", default="data/synthetic", help="output root (gets sequences/XX/...)")
-  ap.add_argument("--preset", default="small", choices=simulate.PRESETS)
+  ap.add_argument("--preset", default="small", choices=simulate.PRESETS,
+                  help="small (configs/small.py); small_memory: small with slow, stop-and-go "
+                       "and briefly occluded movers (--out data/synthetic_memory); hdl64; "
+                       "livox; kitti")
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--frames", type=int, default=None, help="frames per sequence (preset default)")
   ap.add_argument("--sequences", default=None,

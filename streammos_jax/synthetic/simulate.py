@@ -27,9 +27,11 @@ from streammos_jax.synthetic import world as world_lib
 
 @dataclasses.dataclass(frozen=True)
 class DatasetPreset:
-  """A sensor plus the sequences to write: {seq id: (split, frames)}."""
+  """A sensor plus the sequences to write: {seq id: (split, frames)}, and the street world's
+  mover profile (`world.build_world`; "memory": slow, stop-and-go and occluded movers)."""
   sensor: str
   sequences: dict
+  movers: str = "default"
 
 
 def _seqs(ids, split, frames):
@@ -40,6 +42,11 @@ DATASETS = {
     # configs/small.py: train 00-03, val 04, test 05.
     "small": DatasetPreset("small", {**_seqs(range(4), "train", 100), **_seqs([4], "val", 100),
                                      **_seqs([5], "test", 100)}),
+    # small's sensor and sequences in the "memory" world (memory_movers.py): more slow,
+    # stop-and-go and briefly occluded movers; configs point data.root at data/synthetic_memory.
+    "small_memory": DatasetPreset("small", {**_seqs(range(4), "train", 100),
+                                            **_seqs([4], "val", 100),
+                                            **_seqs([5], "test", 100)}, movers="memory"),
     # SemanticKITTI ids: train 00-07, 09, 10; val 08; test 11-21 (short, labelled).
     "hdl64": DatasetPreset("hdl64", {**_seqs([0, 1, 2, 3, 4, 5, 6, 7, 9, 10], "train", 30),
                                      **_seqs([8], "val", 30),
@@ -128,17 +135,20 @@ def simulate_frame(w: world_lib.World, pose: np.ndarray, t: int, sp: sensor_lib.
 
 
 def sequence_frames(seq: str, frames: int, sensor: str, seed: int, pose_noise: float = 0.0,
-                    density: float = 1.0
+                    density: float = 1.0, movers: str = "default"
                     ) -> tuple[np.ndarray, Iterator[tuple[int, np.ndarray, np.ndarray]], object]:
   """Simulates one sequence for both write_sequence and `source.simulated_frames`: returns
   (LiDAR poses [frames, 4, 4] relative to frame 0 as written to poses.txt, drift included; a
-  lazy iterator of (t, points [N, 4] float32, labels [N] uint32); the world)."""
+  lazy iterator of (t, points [N, 4] float32, labels [N] uint32); the world). movers picks the
+  street world's mover profile (the kitti sensor has only "default")."""
   if sensor == "kitti":
+    if movers != "default":
+      raise ValueError(f"the kitti sensor's world has no movers profile {movers!r}")
     return kitti_sim.sequence_frames(seq, frames, seed, pose_noise, density, drift=_drift)
   sp = sensor_lib.PRESETS[sensor]
   seq_i = int(seq)
   rng = np.random.default_rng([seed, seq_i, 0])
-  w = world_lib.build_world(rng, frames, density=density)
+  w = world_lib.build_world(rng, frames, density=density, movers=movers)
   poses_w = w.ego_poses()
   rel = np.linalg.inv(poses_w[0]) @ poses_w                       # LiDAR poses, frame 0 = I
   if pose_noise > 0:
@@ -154,12 +164,12 @@ def sequence_frames(seq: str, frames: int, sensor: str, seed: int, pose_noise: f
 
 
 def write_sequence(out: str, seq: str, frames: int, sensor: str, seed: int,
-                   pose_noise: float = 0.0, density: float = 1.0) -> dict:
+                   pose_noise: float = 0.0, density: float = 1.0, movers: str = "default") -> dict:
   """Builds a world for (seed, seq), simulates `frames` frames and writes the sequence."""
-  if sensor == "kitti":
+  if sensor == "kitti" and movers == "default":
     return kitti_sim.write_sequence(out, seq, frames, seed, pose_noise, density, drift=_drift,
                                     calib=kitti_calib)
-  rel, sweeps, w = sequence_frames(seq, frames, sensor, seed, pose_noise, density)
+  rel, sweeps, w = sequence_frames(seq, frames, sensor, seed, pose_noise, density, movers)
   return scene.write_frames(out, seq, rel, sweeps, w, kitti_calib())
 
 
@@ -193,13 +203,14 @@ def generate(out: str, preset: str = "small", seed: int = 0, frames: int | None 
   stats = {}
   if workers <= 1:
     for s, n in jobs.items():
-      stats[s] = write_sequence(out, s, n, ds.sensor, seed, pose_noise)
+      stats[s] = write_sequence(out, s, n, ds.sensor, seed, pose_noise, movers=ds.movers)
       if verbose:
         print(f"sequence {s}: {n} frames", flush=True)
   else:
     ctx = multiprocessing.get_context(START_METHOD)
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as ex:
-      futs = {s: ex.submit(write_sequence, out, s, n, ds.sensor, seed, pose_noise)
+      futs = {s: ex.submit(write_sequence, out, s, n, ds.sensor, seed, pose_noise,
+                           movers=ds.movers)
               for s, n in jobs.items()}
       for s, f in futs.items():
         stats[s] = f.result()
@@ -208,6 +219,7 @@ def generate(out: str, preset: str = "small", seed: int = 0, frames: int | None 
   summary = {
       "preset": preset, "sensor": sensor_lib.SENSORS[ds.sensor].summary(),
       "seed": seed, "pose_noise": pose_noise,
+      **({"movers": ds.movers} if ds.movers != "default" else {}),
       "splits": {sp: sorted(s for s, (x, _) in seqs.items() if x == sp)
                  for sp in ("train", "val", "test")},
       "sequences": stats, "seconds": round(time.perf_counter() - t0, 2),
@@ -218,16 +230,26 @@ def generate(out: str, preset: str = "small", seed: int = 0, frames: int | None 
   return summary
 
 
+# Folder names that belong to one preset: generating another preset into them is refused.
+ROOT_PRESETS = {"synthetic_memory": "small_memory"}
+
+
 def ensure_generated(config) -> None:
-  """Generates the simulator's data set when the config points at the absent default root (data.root,
-  and data.mix_root when a mix is configured); a missing root that is not the simulator's is a
-  one-line DataError."""
+  """Generates the simulator's data set (preset data.synthetic_preset) when the config points at an
+  absent simulator root (data.root, and data.mix_root when a mix is configured): one whose folder
+  name starts with "synthetic" (data/synthetic, data/synthetic_memory) or ends with it; a missing
+  root that is not the simulator's is a one-line DataError."""
   from streammos_jax.data.training_data import training_roots
   for root in training_roots(config):
     if os.path.isdir(os.path.join(root, "sequences")):
       continue
-    if os.path.normpath(root) != os.path.normpath("data/synthetic") and not root.endswith("synthetic"):
+    name = os.path.basename(os.path.normpath(root))
+    if not (name.startswith("synthetic") or root.endswith("synthetic")):
       raise kitti_io.DataError(f"{root}: no sequences/ folder (give the SemanticKITTI root: "
                                f"--config.data.root for train.py, --data-root for evaluate.py)")
+    want = ROOT_PRESETS.get(name)
+    if want and config.data.synthetic_preset != want:
+      raise kitti_io.DataError(f"{root}: this folder holds the simulator's '{want}' preset, but "
+                               f"data.synthetic_preset is '{config.data.synthetic_preset}' (set both)")
     print(f"generating the simulator's '{config.data.synthetic_preset}' data set into {root} ...", flush=True)
     generate(root, preset=config.data.synthetic_preset, seed=0)

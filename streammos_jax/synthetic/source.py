@@ -22,7 +22,7 @@ def simulated_frames(preset: str = "small", sequences: list[str] | None = None, 
 
   def stream() -> Iterator[Frame]:
     for seq, n in jobs.items():
-      poses, sweeps, _ = simulate.sequence_frames(seq, n, ds.sensor, seed, pose_noise)
+      poses, sweeps, _ = simulate.sequence_frames(seq, n, ds.sensor, seed, pose_noise, movers=ds.movers)
       for t, points, labels in sweeps:
         yield Frame(seq, t, points, poses[t].copy(), labels, f"{t:06d}")
 

@@ -18,6 +18,9 @@ Moving rule: an object is *moving* in frame t when its speed, |p_t - p_{t-1}| / 
 difference at t = 0), is at least `MOVING_SPEED` = 0.5 m/s; it then carries the moving id
 (252 car, 253 bicyclist, 254 person, 258 truck), otherwise its static id (10, 31, 30, 18).
 Parked vehicles never move; a stopped vehicle is static.
+
+`build_world(..., movers="memory")` (memory_movers.py) adds slow, stop-and-go and briefly
+occluded movers, drawn from a generator of its own; "default" builds what it always built.
 """
 from __future__ import annotations
 
@@ -28,6 +31,7 @@ import numpy as np
 from streammos_jax.synthetic.classes import (BICYCLIST, BUILDING, CAR, FENCE, PARKING, PERSON,
                                              POLE, ROAD, SIDEWALK, SIGN, TERRAIN, TRUCK, TRUNK,
                                              VEGETATION, moving_id)
+from streammos_jax.synthetic import memory_movers
 from streammos_jax.synthetic.primitives import PrimBuilder, Prims
 from streammos_jax.synthetic.scene import DT
 
@@ -267,15 +271,16 @@ def _idm(u, v, v0, length, leader, amax, stops_u, red, hold, steps, dt):
 
   leader[i]: index of the vehicle ahead in the same lane (-1 none; order never changes).
   stops_u [A, K]: stop-line positions of the front bumper (inf: none); red(step) -> [A, K] bool.
-  hold [A, 2]: a time window (s) in which the vehicle wants to stand still.
+  hold [A, 2] or [A, H, 2]: time windows (s) in which the vehicle wants to stand still.
   """
   b, s0, th, bmax = 2.0, 2.0, 1.2, 5.0
   us, vs = [u.copy()], [v.copy()]
   has = leader >= 0
   li = np.where(has, leader, 0)
+  hold = hold if hold.ndim == 3 else hold[:, None]
   for k in range(steps):
     t = k * dt
-    holding = (t >= hold[:, 0]) & (t < hold[:, 1])
+    holding = ((t >= hold[..., 0]) & (t < hold[..., 1])).any(axis=-1)
     want = np.where(holding, 1.0, v0)
     free = 1.0 - (v / want) ** 4
     gap = np.where(has, u[li] - length[li] / 2 - (u + length / 2), np.inf)
@@ -299,8 +304,14 @@ def _idm(u, v, v0, length, leader, amax, stops_u, red, hold, steps, dt):
 # ----------------------------------------------------------------------------- world builder
 
 def build_world(rng: np.random.Generator, frames: int, warmup: int = 30,
-                density: float = 1.0) -> World:
-  """Builds one sequence's world and simulates `frames` frames of traffic (after `warmup`)."""
+                density: float = 1.0, movers: str = "default") -> World:
+  """Builds one sequence's world and simulates `frames` frames of traffic (after `warmup`).
+
+  movers "memory" adds slow, stop-and-go and occluded movers (`memory_movers`) from a generator
+  of its own, so "default" draws, and builds, exactly what it always did."""
+  memory_movers.check_profile(movers)
+  mem = movers == "memory"
+  mrng = memory_movers.aux_rng(rng) if mem else None
   ground = Ground.random(rng)
   road = Road(amp=rng.uniform(0.0, 10.0), wavelength=rng.uniform(350.0, 700.0),
               phase=rng.uniform(0, 2 * np.pi))
@@ -414,6 +425,9 @@ def build_world(rng: np.random.Generator, frames: int, warmup: int = 30,
         px, py = bx + off * (CROSS_HALF + 0.6) * np.cos(th), by + off * (CROSS_HALF + 0.6) * np.sin(th)
         z0 = zg(px, py)
         sb.add("cyl", (px, py, z0 - 0.2, z0 + 4.5, 0.12), POLE, 0, 0.35)
+  if mem:
+    occ_rows = memory_movers.add_occluders(sb, mrng, road, x_lo, x_hi, near_cross, zg,
+                                           vehicle_shape, new_inst)
   static = sb.build()
 
   # ---- traffic
@@ -505,6 +519,7 @@ def build_world(rng: np.random.Generator, frames: int, warmup: int = 30,
           first = False
           u += length + rng.uniform(5.0, 30.0) / density
   n_veh = len(a_sem)
+  main_lanes = {i for i, ln in enumerate(lanes) if ln.kind == "main"}
 
   # Pedestrians: main sidewalks (both directions) and cross-street sidewalks; some stand still.
   ped_lanes = []
@@ -526,6 +541,8 @@ def build_world(rng: np.random.Generator, frames: int, warmup: int = 30,
                                  direction=tuple(side * sign * n_vec)),
                             (0.0, CROSS_LEN - WALK_EDGE), 25.0))
   for lane, (u_lo, u_hi), spacing in ped_lanes:
+    if mem and lane.kind == "main":
+      lane.d = memory_movers.walk_d(lane.d)
     li = lane_id(lane)
     u = u_lo + rng.uniform(0, spacing)
     while u < u_hi:
@@ -540,6 +557,19 @@ def build_world(rng: np.random.Generator, frames: int, warmup: int = 30,
       ab.add("ell", (0.0, 0.0, 0.9 * h, 0.1, 0.1, 0.12), PERSON, iid, refl, idx)
       a_inst.append(iid)
       u += rng.uniform(0.3, 1.7) * spacing / density
+  if mem:
+    ramps = memory_movers.restyle_agents(mrng, a_kind, a_sem, a_lane, main_lanes, a_lane[ego],
+                                         a_v0, a_amax, a_hold, t_total, warmup * DT)
+
+    def add_ped(side, sign, d, x, v, holds, ramp):
+      idx = add_agent(PERSON, lane_id(Lane("main", d=d, sign=sign)), sign * x, v, 0.5, 0.0,
+                      holds, kind="ped")
+      iid = new_inst()
+      memory_movers.ped_shape(ab, mrng, iid, idx)
+      a_inst.append(iid)
+      ramps.append(ramp)
+
+    memory_movers.add_pedestrians(mrng, occ_rows, x_lo, x_hi, warmup * DT, add_ped)
 
   # ---- simulate
   sem = np.array(a_sem)
@@ -548,7 +578,7 @@ def build_world(rng: np.random.Generator, frames: int, warmup: int = 30,
   v0 = np.array(a_v0, np.float64)
   length = np.array(a_len, np.float64)
   amax = np.array(a_amax, np.float64)
-  hold = np.array(a_hold, np.float64)
+  hold = memory_movers.hold_array(a_hold) if mem else np.array(a_hold, np.float64)
   kinds = np.array(a_kind)
   A = len(sem)
   steps_per_frame = 2
@@ -589,8 +619,11 @@ def build_world(rng: np.random.Generator, frames: int, warmup: int = 30,
   # Pedestrians walk at their pace except in their pause window.
   tt = np.arange(n_steps + 1) * dt
   ped = ~veh
-  pv = np.where((tt[:, None] >= hold[None, ped, 0]) & (tt[:, None] < hold[None, ped, 1]), 0.0,
-                v0[None, ped])
+  if mem:
+    pv = memory_movers.ped_speed(tt, v0[ped], hold[ped], np.array(ramps, np.float64)[ped])
+  else:
+    pv = np.where((tt[:, None] >= hold[None, ped, 0]) & (tt[:, None] < hold[None, ped, 1]),
+                  0.0, v0[None, ped])
   U[:, ped] = u0[ped] + np.concatenate([np.zeros((1, ped.sum())), np.cumsum(pv[1:] * dt, 0)])
   U = U[warmup * steps_per_frame::steps_per_frame][:frames]          # [T, A]
 

@@ -193,7 +193,7 @@ def _flat(x_BxPx: Array) -> Array:
   return x_BxPx.reshape((-1,) + x_BxPx.shape[2:])
 
 
-AUX_NAMES = ("x0", "x1", "mem")
+AUX_NAMES = ("x0", "x1", "mem", "mem_next")   # mem_next: model.aux_mem_next (ours)
 
 
 def stage1_loss(outputs: Mapping[str, Array], batch: Mapping[str, Array],

@@ -69,6 +69,17 @@ def network_order(batch: dict, config) -> dict:
   return {k: v[:, ::-1] for k, v in batch.items()} if order == "newest_first" else batch
 
 
+def hide_past_frames(batch: dict, p: float, rng: jax.Array) -> dict:
+  """Marks every past frame of a run invalid with probability `p` per run (`train.hide_past_frames`,
+  ours): such a run shows the network the current scans only, so that the memory carried through
+  its windows is its one cue of motion."""
+  valid = batch["valid_BxTxFxP"]
+  hidden_B = jax.random.bernoulli(rng, p, (valid.shape[0],))
+  past_F = jnp.arange(valid.shape[2]) > 0
+  drop = hidden_B[:, None, None, None] & past_F[None, None, :, None]
+  return {**batch, "valid_BxTxFxP": jnp.where(drop, jnp.zeros_like(valid), valid)}
+
+
 def window_losses(outputs: dict, batch: dict, config, stage: int) -> tuple[jax.Array, dict, list]:
   """The step's loss from the T windows' outputs and the batch, both in network order:
   (mean over windows, its parts averaged likewise, [each window's parts])."""
@@ -96,9 +107,16 @@ def make_train_step(config, stage: int, tx: optax.GradientTransformation, schedu
   """
   network_order({}, config)   # checks data.window_order
 
+  hide = float(config.train.hide_past_frames)
+  if not 0.0 <= hide <= 1.0:
+    raise ValueError(f"train.hide_past_frames={hide}; expected a probability in [0, 1]")
+
   def loss_fn(params, batch_stats, batch, rng, mask):
     params = _frozen_merge(params, mask)
     batch = network_order(batch, config)
+    if hide > 0.0:
+      rng, hide_rng = jax.random.split(rng)
+      batch = hide_past_frames(batch, hide, hide_rng)
     b = batch["feats_BxTxFxPx7"].shape[0]
     memory = model.initial_memory(params, config, b)
     windows = {k: batch[k] for k in ("feats_BxTxFxPx7", "valid_BxTxFxP") + OPTIONAL_BATCH_KEYS
