@@ -96,9 +96,7 @@ def swap_probe(config, variables, root: str, seqs: Sequence[str], stale_ks: Iter
   `step_fn`: the eval step (default `make_eval_step(config)`; tests give a fake one); `hide_past`:
   every window without its past frames (`hide_past_step`)."""
   seqs = list(seqs)
-  donors = list(donor_seqs) or seqs[1:] + seqs[:1]
-  if len(seqs) == 1 and not donor_seqs:
-    donors = []
+  donors = list(donor_seqs) or (seqs[1:] + seqs[:1] if len(seqs) > 1 else [])
   variables = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
   step_fn = step_fn or make_eval_step(config)
   if hide_past:
