@@ -11,17 +11,22 @@ config) runs on the same inputs from the same converted weights (stage 2: plus t
 - loss terms (per window and head: CE/OHEM, Lovasz, head total, window total; the step total)
   within 1e-4 relative;
 - gradients against the exact step (their step replayed in float64, `*_grad64.npz`): per tensor
-  within max(1e-3, 2 x their own float32 error), since their float32 gradients are themselves up
-  to 3.6e-3 from it; the issue's 1e-3 against their float32 gradients is a strict xfail;
-- parameters after the step and BN running statistics within 1e-5 (max |difference| over
-  max(1, max |theirs|); num_batches_tracked has no counterpart here and is skipped);
+  within FLOAT32_FACTOR of its float32 resolution on the machine that runs the test (the larger
+  of their float32 error and the distance between two float32 evaluations of our step, the points
+  in order and permuted; the comment above FLOAT32_FACTOR says why this holds on any CPU), and a
+  sampler that drops the locations' gradient fails it; the first target, 1e-3 against their float32 gradients, is shown to be
+  below float32 resolution from the golden files alone, and ours against theirs is reported;
+- BN running statistics within 1e-5 (max |difference| over max(1, max |theirs|);
+  num_batches_tracked has no counterpart here and is skipped), and the parameters after the step
+  within the optimizer's update of the gradient difference plus 1e-5;
 - the learning rate at every step of the paper run: float64 host values bit-equal to theirs,
   the jitted float32 schedule equal to their values rounded to float32.
 The golden is one process of batch 1, so `train.replicas` is 1 here (their per-GPU pooling).
 `test_mutation_is_caught` changes one loss weight, the ignored label or the weight-decay set
 and asserts that the same comparison then fails. Skips where ../shared (the weights) is absent.
-Takes about 3.5 minutes on 2 CPU cores (two compiled paper-size steps of 3 windows of 20,000
-points each).
+Takes about 5 minutes on 2 CPU cores (two compiled paper-size steps of 3 windows of 20,000
+points each, each run twice, and one more stage-1 step with a broken sampler); more under the
+instruction-set caps of tools/isa_caps.py.
 """
 from __future__ import annotations
 
@@ -149,8 +154,18 @@ def _opt_state(tx, params, k: int):
       tx.init(params))
 
 
+def permuted(batch: dict, seed: int = 1) -> dict:
+  """The same batch with the points of every frame in another order (the same order in every
+  frame, window and per-point key): in exact arithmetic the same step, in float32 every sum over
+  points (BN statistics, segment-max cells, losses, weight gradients) is added up in another order."""
+  perm = np.random.default_rng(seed).permutation(batch["feats_BxTxFxPx7"].shape[3])
+  return {k: v[:, :, :, perm] if k.startswith(("feats_", "coords_", "valid_")) else v[:, :, perm]
+          for k, v in batch.items()}
+
+
 def _run(stage: int) -> dict:
-  """Our train_step at the golden's step index, from the converted weights: state, metrics, extras."""
+  """Our train_step at the golden's step index, from the converted weights: state, metrics, extras,
+  and the gradients of the same step on the point-permuted batch (one more call, same compile)."""
   from streammos_jax.convert_torch import convert
   from streammos_jax.training import optim
   from streammos_jax.training.state import TrainState
@@ -170,8 +185,10 @@ def _run(stage: int) -> dict:
   batch = _batch(g, stage)
   before = jax.device_get(state)
   new, metrics, extras = jax.device_get(step(state, batch))
+  _, metrics_perm, extras_perm = jax.device_get(step(state, permuted(batch)))
   return {"golden": g, "config": c, "before": before, "state": new, "metrics": metrics,
-          "extras": extras, "batch": batch, "schedule": schedule, "args": args}
+          "extras": extras, "batch": batch, "schedule": schedule, "args": args,
+          "grads_permuted": extras_perm["grads"], "grad_norm_permuted": metrics_perm["grad_norm"]}
 
 
 @pytest.fixture(scope="module", params=[1, 2], ids=["stage1", "stage2"])
@@ -263,15 +280,26 @@ def test_loss_terms(run):
   assert not bad, bad
 
 
-# Float32 resolution. Their own float32 step differs from the same step computed in float64 (the
-# exact gradient, `authors_train_golden_stage*_grad64.npz`) by up to 3.6e-3 per tensor, 33 of 219
-# tensors above 1e-3, so no float32 implementation can meet 1e-3 against their float32 gradients.
-# Ours is therefore held against the exact gradient, with their float32 error as the yardstick:
-# per tensor within max(GRAD_TOL, FLOAT32_FACTOR x theirs). One tensor is exactly zero in exact
-# arithmetic (the point encoder's input-BN bias: a constant shift that the next BN removes); where
-# the exact norm is below ZERO_REL x the global norm, both float32 gradients must be below
-# ZERO_ABS x the global norm instead.
-FLOAT32_FACTOR, ZERO_REL, ZERO_ABS = 2.0, 1e-12, 1e-6
+# Float32 resolution, and why the bounds below hold on any CPU. Their own float32 step differs
+# from the same step computed in float64 (the exact gradient, `authors_train_golden_stage*_grad64
+# .npz`) by up to 3.6e-3 per tensor (33 of 219 tensors above 1e-3), and ours by as much, in other
+# tensors on other CPUs: measured on one AMD EPYC (AVX-512) under four instruction-set caps
+# (tools/isa_caps.py), ours is up to 4.9e-3 from the exact step, 37-72 tensors above 1e-3, and
+# the same step with the points in another order (`permuted`) moves a tensor by up to 3.2e-3.
+# What moves between CPUs is the order and width of the float32 sums (XLA:CPU vectorises
+# reductions 4, 8 or 16 wide; the convolutions' weight gradients add over 20,000 x 3 points; BN
+# statistics add over every point), fused multiply-adds (AVX2 and up) and XLA's exp / log / tanh
+# approximations, amplified by the network's few ill-conditioned tensors (the deepest heads' BN
+# and channel attention, whose gradients are small differences of large sums); segment-max ties
+# and OHEM's top-k cut turn a last-bit change into another point's gradient. So each tensor is
+# held to its own float32 resolution measured on the machine that runs the test: the larger of
+# their float32 error and the distance between our two float32 evaluations of the step (points
+# in order and permuted), at least GRAD_TOL; both of our evaluations must lie within
+# FLOAT32_FACTOR of it. A bug is the same in both orders and absent from theirs, so it stands out
+# (test_a_wrong_gradient_is_caught: a sampler that drops the locations' gradient). One tensor is exactly zero in exact arithmetic (the point encoder's input-BN
+# bias: a constant shift that the next BN removes); where the exact norm is below ZERO_REL x the
+# global norm, every float32 gradient must be below ZERO_ABS x the global norm instead.
+FLOAT32_FACTOR, ZERO_REL, ZERO_ABS = 4.0, 1e-12, 1e-6
 
 
 def _exact(stage: int) -> dict:
@@ -290,70 +318,120 @@ def _torch_grads(g: dict, grads, stage: int) -> dict[str, np.ndarray]:
   return out
 
 
-def exact_errors(g: dict, exact: dict, grads, stage: int) -> dict[str, tuple[float, float]]:
-  """{torch name: (ours, theirs)}: each float32 gradient's ||g - exact|| / ||exact||, or, for a
-  tensor whose exact gradient is zero (ZERO_REL), ||g|| / global norm (both marked negative)."""
+def float32_errors(g: dict, exact: dict, grads, grads_permuted, stage: int) -> dict[str, dict]:
+  """{torch name: {"ours", "permuted", "theirs", "spread", "bound"}}: each float32 gradient's
+  ||g - exact|| / ||exact||, the distance between our two evaluations on the same scale, and the
+  bound FLOAT32_FACTOR x max(theirs, spread, GRAD_TOL). For a tensor whose exact gradient is zero
+  (ZERO_REL) the errors are ||g|| / global norm and the bound is ZERO_ABS ("zero": True)."""
   norm = float(exact["grad_norm"])
-  errs = {}
-  for name, mine in _torch_grads(g, grads, stage).items():
+  a, b = _torch_grads(g, grads, stage), _torch_grads(g, grads_permuted, stage)
+  out = {}
+  for name in a:
     ref = exact[f"grad64/{name}"].astype(np.float64)
     theirs = g[f"grad/{name}"].astype(np.float64)
-    if np.linalg.norm(ref) < ZERO_REL * norm:
-      errs[name] = (-np.linalg.norm(mine) / norm, -np.linalg.norm(theirs) / norm)
-    else:
-      d = lambda a: float(np.linalg.norm(a - ref) / np.linalg.norm(ref))
-      errs[name] = (d(mine), d(theirs))
-  return errs
+    zero = np.linalg.norm(ref) < ZERO_REL * norm
+    scale = norm if zero else float(np.linalg.norm(ref))
+    d = lambda x: float(np.linalg.norm(x - (0.0 if zero else ref)) / scale)
+    e = {"ours": d(a[name]), "permuted": d(b[name]), "theirs": d(theirs),
+         "spread": float(np.linalg.norm(a[name] - b[name]) / scale), "zero": bool(zero)}
+    e["bound"] = ZERO_ABS if zero else FLOAT32_FACTOR * max(e["theirs"], e["spread"], GRAD_TOL)
+    out[name] = e
+  return out
+
+
+def _report(stage: int, errs: dict) -> str:
+  rel = {k: e for k, e in errs.items() if not e["zero"]}
+  ratio = {k: max(e["ours"], e["permuted"]) / (e["bound"] / FLOAT32_FACTOR) for k, e in rel.items()}
+  worst = max(ratio, key=ratio.get)
+  med = lambda key: np.median([e[key] for e in rel.values()])
+  above = lambda key: sum(e[key] > GRAD_TOL for e in rel.values())
+  return (f"stage {stage} vs the exact step ({len(rel)} tensors): above {GRAD_TOL}: ours {above('ours')}, "
+          f"permuted {above('permuted')}, theirs {above('theirs')}; median ours {med('ours'):.1e}, "
+          f"permuted {med('permuted'):.1e}, theirs {med('theirs'):.1e}, spread {med('spread'):.1e}; "
+          f"largest ours {max(e['ours'] for e in rel.values()):.2e}; worst ratio to the float32 "
+          f"resolution {ratio[worst]:.2f} (of {FLOAT32_FACTOR}) at {worst} {rel[worst]}")
 
 
 def test_gradients_against_the_exact_step(run):
-  """Every gradient as close to the exact (float64) step as their own float32 step is, within
-  FLOAT32_FACTOR; and the global gradient norm within GRAD_TOL of theirs."""
+  """Every gradient, in both point orders, within FLOAT32_FACTOR of its float32 resolution on this
+  machine (the comment above); the global gradient norm within GRAD_TOL of theirs."""
   g, stage = run["golden"], run["stage"]
   exact = _exact(stage)
   assert json.loads(str(exact["meta/json"]))["samples"] == json.loads(str(g["meta/json"]))["samples"]
   assert abs(float(exact["loss/total"]) - float(g["loss/total"])) <= LOSS_TOL * float(g["loss/total"])
-  errs = exact_errors(g, exact, run["extras"]["grads"], stage)
+  errs = float32_errors(g, exact, run["extras"]["grads"], run["grads_permuted"], stage)
   assert len(errs) == sum(k.startswith("grad/") for k in g)    # every tensor with a gradient
-  ours_norm = float(run["metrics"]["grad_norm"])
-  assert abs(ours_norm - float(g["grad_norm"])) <= GRAD_TOL * float(g["grad_norm"])
-  zero = {k: v for k, v in errs.items() if v[0] < 0}
-  rel = {k: v for k, v in errs.items() if v[0] >= 0}
-  worst = max(rel, key=lambda k: rel[k][0])
-  worst_theirs = max(rel, key=lambda k: rel[k][1])
-  ratio = {k: o / max(GRAD_TOL, t) for k, (o, t) in rel.items()}
-  print(f"stage {stage} vs the exact step: ours worst {worst} {rel[worst][0]:.2e} (theirs "
-        f"{rel[worst][1]:.2e}); theirs worst {worst_theirs} {rel[worst_theirs][1]:.2e}; above "
-        f"{GRAD_TOL}: ours {sum(o > GRAD_TOL for o, _ in rel.values())}, theirs "
-        f"{sum(t > GRAD_TOL for _, t in rel.values())} of {len(rel)}; median ours "
-        f"{np.median([o for o, _ in rel.values()]):.1e} theirs "
-        f"{np.median([t for _, t in rel.values()]):.1e}; worst ratio {max(ratio.values()):.2f}; "
-        f"exactly-zero tensors {zero}")
-  bad = {k: rel[k] for k, r in ratio.items() if not r <= FLOAT32_FACTOR}
-  bad.update({k: v for k, v in zero.items() if not (-v[0] <= ZERO_ABS and -v[1] <= ZERO_ABS)})
+  for norm in (run["metrics"]["grad_norm"], run["grad_norm_permuted"]):
+    assert abs(float(norm) - float(g["grad_norm"])) <= GRAD_TOL * float(g["grad_norm"])
+  print(_report(stage, errs))
+  bad = {k: e for k, e in errs.items()
+         if not (e["ours"] <= e["bound"] and e["permuted"] <= e["bound"]
+                 and (not e["zero"] or e["theirs"] <= e["bound"]))}
   assert not bad, bad
 
 
-@pytest.mark.xfail(strict=True, reason="below float32 resolution: their own float32 step is up to "
-                   "3.6e-3 from the exact one (test_gradients_against_the_exact_step)")
-def test_gradients_meet_the_target(run):
-  """The issue's literal target: 1e-3 per tensor against their float32 gradients."""
-  errs = grad_errors(run["golden"], run["extras"]["grads"], run["stage"])
-  assert all(v <= GRAD_TOL for v in errs.values())
+def test_a_wrong_gradient_is_caught(run, monkeypatch):
+  """The comparison has teeth: the same step with a deformable sampler whose backward drops the
+  gradient of the sampling locations (the forward, and so every loss, unchanged) fails it."""
+  from streammos_jax.model import deform_attn
+  from streammos_jax.training import optim
+  from streammos_jax.training.train_step import make_train_step
+  from streammos_jax.xla_options import compiler_options
+  if run["stage"] != 1:
+    pytest.skip("stage 2 trains the movable head only, which has no deformable attention")
+  g, stage, c = run["golden"], run["stage"], run["config"]
+  sample = deform_attn.deform_sample
+  monkeypatch.setattr(deform_attn, "deform_sample",
+                      lambda value, loc, attn: sample(value, jax.lax.stop_gradient(loc), attn))
+  tx = optim.make_optimizer(c.train, run["schedule"], run["before"].params, stage)
+  step = jax.jit(make_train_step(c, stage, tx, run["schedule"], inspect=True),
+                 compiler_options=compiler_options(c))
+  _, metrics, extras = jax.device_get(step(run["before"], run["batch"]))
+  assert abs(float(metrics["loss"]) - float(run["metrics"]["loss"])) <= 1e-6 * float(run["metrics"]["loss"])
+  exact = _exact(stage)
+  bounds = float32_errors(g, exact, run["extras"]["grads"], run["grads_permuted"], stage)  # unbroken
+  broken = float32_errors(g, exact, extras["grads"], extras["grads"], stage)
+  past = {k: round(e["ours"] / bounds[k]["bound"], 1) for k, e in broken.items()
+          if e["ours"] > bounds[k]["bound"]}
+  worst = sorted(past, key=past.get)[-3:]
+  print(f"sampler without the location gradient: {len(past)} of {len(broken)} tensors past their "
+        f"bound, worst (x bound): {({k: past[k] for k in worst})}")
+  assert any("sampling_offsets" in k for k in past), past
 
 
-def test_their_float32_step_misses_the_target_too():
-  """Why the literal target is out of reach: their float32 gradients against the exact step."""
-  g, exact = _golden(1), _exact(1)
-  norm = float(exact["grad_norm"])
-  errs = {}
-  for k in g:
-    if k.startswith("grad/"):
-      ref = exact["grad64/" + k[len("grad/"):]].astype(np.float64)
-      if np.linalg.norm(ref) >= ZERO_REL * norm:
-        errs[k] = float(np.linalg.norm(g[k] - ref) / np.linalg.norm(ref))
-  assert sum(v > GRAD_TOL for v in errs.values()) >= 10, errs
-  assert max(errs.values()) > 2 * GRAD_TOL
+def test_the_literal_target_is_below_float32_resolution():
+  """The target as first written, 1e-3 per tensor against their float32 gradients, measures two
+  float32 roundings at once, and no implementation can meet it: the exact gradient itself (what a
+  float32 step tends to as its rounding goes to zero) misses it on more than 10 tensors, by up to
+  3.6e-3. This depends on the golden files only, so it passes or fails the same on every CPU.
+  Ours against theirs is reported by test_gradients_against_theirs_are_reported."""
+  for stage in (1, 2):
+    g, exact = _golden(stage), _exact(stage)
+    norm = float(exact["grad_norm"])
+    errs = {}
+    for k in g:
+      if k.startswith("grad/"):
+        ref = exact["grad64/" + k[len("grad/"):]].astype(np.float64)
+        if np.linalg.norm(ref) >= ZERO_REL * norm:
+          errs[k] = float(np.linalg.norm(g[k] - ref) / np.linalg.norm(ref))
+    assert sum(v > GRAD_TOL for v in errs.values()) >= (10 if stage == 1 else 1), errs
+    assert max(errs.values()) > GRAD_TOL
+
+
+def test_gradients_against_theirs_are_reported(run):
+  """Ours against their float32 gradients (the literal target), reported; each within the sum of
+  the two distances to the exact step (two comparisons of different code paths that must agree)."""
+  g, stage = run["golden"], run["stage"]
+  vs_theirs = grad_errors(g, run["extras"]["grads"], stage)
+  errs = float32_errors(g, _exact(stage), run["extras"]["grads"], run["grads_permuted"], stage)
+  aliases = json.loads(str(g["meta/json"]))["aliases"]
+  rel = {k: v for k, v in vs_theirs.items() if not errs[aliases.get(k, k)]["zero"]}
+  print(f"stage {stage} against their float32 gradients: {sum(v <= GRAD_TOL for v in rel.values())} "
+        f"of {len(rel)} within {GRAD_TOL}, worst {max(rel.values()):.2e}")
+  # the triangle inequality through the exact gradient (rescaled from ||exact|| to ||theirs||)
+  e = {k: errs[aliases.get(k, k)] for k in rel}
+  bounds = {k: (e[k]["ours"] + e[k]["theirs"]) / (1 - e[k]["theirs"]) * (1 + 1e-6) for k in rel}
+  assert not {k: (v, bounds[k]) for k, v in rel.items() if not v <= bounds[k]}
 
 
 def test_bn_statistics_after_the_step(run):
@@ -371,18 +449,44 @@ def test_bn_statistics_after_the_step(run):
   assert not bad, bad
 
 
-# The parameters after the step differ from theirs by lr (1 + momentum) x the gradient difference
-# (test_optimizer_step_on_their_gradients shows the rest is exact); measured worst below.
-PARAM_BOUND = 5e-5     # measured: 3.0e-5 (stage 1), 4.2e-5 (stage 2)
+# The parameters after the step differ from theirs by the optimizer's update of the gradient
+# difference (lr (1 + momentum) x it for SGD + Nesterov from zero momentum), so their bound
+# follows from the gradients: per tensor, max |ours - theirs| <= max |update(our gradients) -
+# update(their gradients)| + PARAM_TOL, on the scale of state_errors. test_optimizer_step_on_
+# their_gradients shows the optimizer itself is exact to PARAM_TOL on their gradients.
 
 
-def test_parameters_after_the_step_within_the_measured_bounds(run):
-  g, new = run["golden"], run["state"]
-  errs = {k: v for k, v in state_errors(g, new.params, new.batch_stats, run["stage"]).items()
+def update_gaps(g: dict, before, grads, stage: int, config, schedule) -> dict[str, float]:
+  """{state_errors key: max |update(ours) - update(theirs)| / max(1, max |theirs after|)}."""
+  from streammos_jax.training import optim
+  tx = optim.make_optimizer(config.train, schedule, before.params, stage)
+  opt_state = _opt_state(tx, before.params, int(g["opt/step_index"]))
+  ours, _ = tx.update(grads, opt_state, before.params)
+  theirs, _ = tx.update(their_grads(g, before.params, stage), opt_state, before.params)
+  aliases = json.loads(str(g["meta/json"]))["aliases"]
+  out = {}
+  for tkey, path, kind in _rules(stage):
+    canon = aliases.get(tkey, tkey)
+    for prefix in ("param_after", "param_after_head"):
+      key = f"{prefix}/{canon}"
+      if path.startswith("params/") and key in g:
+        leaf = path[len("params/"):]
+        gap = np.abs(np.asarray(_leaf(ours, leaf), np.float64) - np.asarray(_leaf(theirs, leaf), np.float64))
+        out[key] = float(gap.max() / max(1.0, np.abs(g[key].astype(np.float64)).max()))
+  return out
+
+
+def test_parameters_after_the_step_follow_from_the_gradients(run):
+  g, new, stage = run["golden"], run["state"], run["stage"]
+  errs = {k: v for k, v in state_errors(g, new.params, new.batch_stats, stage).items()
           if k.startswith("param_after")}
   assert len(errs) == sum(k.startswith("param_after") for k in g)
-  print(f"stage {run['stage']} worst parameter after the step: {_worst(errs)}")
-  assert not {k: v for k, v in errs.items() if not v <= PARAM_BOUND}
+  gaps = update_gaps(g, run["before"], run["extras"]["grads"], stage, run["config"], run["schedule"])
+  assert set(gaps) == set(errs)
+  worst = max(errs, key=lambda k: errs[k] - gaps[k])
+  print(f"stage {stage} parameters after the step: worst {max(errs.values()):.2e}; largest excess over "
+        f"the update gap {errs[worst] - gaps[worst]:.1e} at {worst}")
+  assert not {k: (v, gaps[k]) for k, v in errs.items() if not v <= gaps[k] + PARAM_TOL}
   assert float(run["metrics"]["lr"]) == np.float32(g["opt/lr"])
 
 

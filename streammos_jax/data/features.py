@@ -63,6 +63,11 @@ def point_coords(xyz_Px3: np.ndarray, grid, sensor) -> np.ndarray:
   cell_x, col = (y - y_min) / cell_y on the `grid.bev_size` grid; range-view row =
   (fov_up - asin(z / d)) / (fov / rv_height), col = (pi - atan2(x, y)) / (2 pi / rv_width),
   d = |xyz| + 1e-12. The network takes these as `coords_BxFxPx4` (streammos_jax/model).
+  asin and atan2 are evaluated in float64 and rounded to float32 (the rest is float32 as theirs):
+  NumPy's float32 versions are its own SIMD code on AVX-512 CPUs and the C library's elsewhere, and
+  differ in the last bit, which moves a point into the next range-view cell on one machine and
+  not on another (tests/test_segment_golden.py); the float64 results of both round to the same
+  float32 (they would differ only within 1 float64 ulp of a float32 rounding boundary).
   """
   xyz = np.asarray(xyz_Px3, np.float32)
   out_Px4 = np.empty((xyz.shape[0], 4), np.float32)
@@ -74,6 +79,8 @@ def point_coords(xyz_Px3: np.ndarray, grid, sensor) -> np.ndarray:
   d_phi = np.float32(2.0 * np.pi / sensor.rv_width)
   with np.errstate(invalid="ignore", divide="ignore"):
     d = np.sqrt(_sum_sq(xyz)) + np.float32(1e-12)
-    out_Px4[:, 2] = (fov_up - np.arcsin(xyz[:, 2] / d)) / d_theta
-    out_Px4[:, 3] = (np.float32(np.pi) - np.arctan2(xyz[:, 0], xyz[:, 1])) / d_phi
+    asin = np.arcsin((xyz[:, 2] / d).astype(np.float64)).astype(np.float32)
+    atan2 = np.arctan2(xyz[:, 0].astype(np.float64), xyz[:, 1].astype(np.float64)).astype(np.float32)
+    out_Px4[:, 2] = (fov_up - asin) / d_theta
+    out_Px4[:, 3] = (np.float32(np.pi) - atan2) / d_phi
   return out_Px4

@@ -3,7 +3,8 @@
 One kernel so far: the weight gradient of NHWC convolutions (`conv_weight_grad`), which
 model/conv_grad.py uses on the CPU backend. The shared library is compiled once per machine
 with the system's C++ compiler (`$CXX`, else g++, c++ or clang++; 5-15 s) against jaxlib's XLA
-FFI headers, with `-march=native`, and kept in a cache folder (`$STREAMMOS_KERNEL_CACHE`, else
+FFI headers, with `-march=native` (`$STREAMMOS_KERNEL_MARCH` names another target, e.g. `x86-64-v2`,
+to reproduce another machine's instruction set; tests/test_isa_caps.py), and kept in a cache folder (`$STREAMMOS_KERNEL_CACHE`, else
 `$XDG_CACHE_HOME/streammos_jax`, else ~/.cache/streammos_jax) under a name hashed from the
 source, the jaxlib version, the compiler, its flags and the CPU's feature flags, so a change of
 any of them builds anew. Where no compiler works, `available()` is False (one warning says
@@ -31,7 +32,9 @@ _lock = threading.Lock()
 _state: dict = {}
 
 
-_FLAGS = ("-O3", "-std=gnu++17", "-shared", "-fPIC", "-march=native", "-fno-fast-math")
+def _flags() -> tuple[str, ...]:
+  march = os.environ.get("STREAMMOS_KERNEL_MARCH") or "native"
+  return ("-O3", "-std=gnu++17", "-shared", "-fPIC", f"-march={march}", "-fno-fast-math")
 
 
 def _cpu_flags() -> str:
@@ -64,7 +67,8 @@ def _build() -> str:
     raise RuntimeError("no C++ compiler found ($CXX, g++, c++, clang++)")
   with open(_SOURCE, "rb") as f:
     src = f.read()
-  key = hashlib.sha256(src + " ".join([jax.lib.__version__, cxx, *_FLAGS, _cpu_flags()]).encode()
+  flags = _flags()
+  key = hashlib.sha256(src + " ".join([jax.lib.__version__, cxx, *flags, _cpu_flags()]).encode()
                        ).hexdigest()[:16]
   folder = _cache_dir()
   lib = os.path.join(folder, f"cpu_kernels_{key}.so")
@@ -73,7 +77,7 @@ def _build() -> str:
   os.makedirs(folder, exist_ok=True)
   fd, tmp = tempfile.mkstemp(suffix=".so", dir=folder)
   os.close(fd)
-  cmd = [cxx, *_FLAGS, "-I", jax.ffi.include_dir(), _SOURCE, "-o", tmp]
+  cmd = [cxx, *flags, "-I", jax.ffi.include_dir(), _SOURCE, "-o", tmp]
   try:
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     if done.returncode != 0:

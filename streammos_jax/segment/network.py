@@ -40,6 +40,7 @@ class Prediction:
   pad_points: int               # points per frame the network ran at (its bucket); 0: no network
   net_ms: float                 # dispatch to result ready (in `stream`, overlapping the voting of
                                 # the scan before when the next scan was already waiting)
+  movable_probs_Nx3: np.ndarray | None = None   # float32 movable softmax per point (head 2)
 
 
 def make_eval_step(config):
@@ -158,8 +159,10 @@ class NetworkPredictor:
     probs[index[keep]] = motion[keep]
     raw = np.zeros(n, np.int32)
     raw[index[keep]] = point_labels(motion[keep], e.raw_label)
-    mov = None
+    mov, mov_probs = None, None
     if movable is not None:
       mov = np.zeros(n, np.int32)
       mov[index[keep]] = point_labels(movable[keep], e.raw_label)
-    return Prediction(raw, probs, mov, int(index.shape[-1]), net_ms)
+      mov_probs = np.zeros((n, 3), np.float32)
+      mov_probs[index[keep]] = movable[keep]
+    return Prediction(raw, probs, mov, int(index.shape[-1]), net_ms, mov_probs)
