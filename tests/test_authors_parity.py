@@ -6,6 +6,13 @@ of each step. Here: their weights go through our converter into configs/streammo
 paper config, authors' conventions), our data layer computes the point features and grid
 coordinates from the raw points, and every stage is compared on the 19,500 real points (the
 golden README gives crops and layouts). Skips where ../shared is absent.
+
+What moves between CPUs here is XLA:CPU's float32 (vector width and order of the convolutions'
+and BN's sums, fused multiply-adds, its exp / tanh / rsqrt approximations), measured under the
+instruction-set profiles of tools/isa_caps.py: at most 6.3e-5 of a tensor's largest magnitude
+against their network (mve1.R2P under the avx and sse4_2 profiles, code without fused
+multiply-adds), within TOL = 1e-4 on every profile. The host's range-view angles are the same bits on every CPU
+(data/features.py: asin / atan2 in float64, rounded), so no point changes cell between them.
 """
 from __future__ import annotations
 
@@ -148,6 +155,8 @@ def test_every_stage_matches_the_authors(golden, streamed, step):
   out, mem, its = streamed[step]
   pairs = _stage_pairs(golden, step, out, mem, its)
   errors = {name: _rel(o, r) for name, (o, r) in pairs.items()}
+  worst = max(errors, key=errors.get)
+  print(f"{step}: worst relative error {errors[worst]:.1e} ({worst}) of {len(errors)} tensors")
   bad = {n: e for n, e in errors.items() if not e <= TOL}
   assert not bad, f"{step}: relative error above {TOL}: {bad}"
   assert len(errors) == 36

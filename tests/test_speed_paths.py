@@ -6,7 +6,9 @@ weights on two real golden windows, and the small config (head 2, seeded non-deg
 random variables) on two random windows, memory carried. Today's network must give the same
 logits and memory to 1e-5 of each tensor's largest magnitude, with YNNPACK off (the CPU default)
 and with XLA:CPU's defaults. The rewritten pieces are also checked on their own, gradients
-included.
+included. Between CPUs only XLA:CPU's float32 moves these numbers (sums' order and width, fused
+multiply-adds): the tests pass under every instruction-set profile of tools/isa_caps.py, whose
+differences stay below TOL.
 """
 from __future__ import annotations
 

@@ -60,7 +60,7 @@ def run_tests(profiles: list[str], pytest_args: list[str], log_dir: str | None) 
   worst = 0
   for p in profiles:
     t0 = time.time()
-    done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *args],
+    done = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-rs", *args],
                           cwd=REPO, env=_env(p), capture_output=True, text=True)
     if log_dir:
       os.makedirs(log_dir, exist_ok=True)
