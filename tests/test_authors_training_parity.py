@@ -283,22 +283,26 @@ def test_loss_terms(run):
 # Float32 resolution, and why the bounds below hold on any CPU. Their own float32 step differs
 # from the same step computed in float64 (the exact gradient, `authors_train_golden_stage*_grad64
 # .npz`) by up to 3.6e-3 per tensor (33 of 219 tensors above 1e-3), and ours by as much, in other
-# tensors on other CPUs: measured on one AMD EPYC (AVX-512) under four instruction-set caps
-# (tools/isa_caps.py), ours is up to 4.9e-3 from the exact step, 37-72 tensors above 1e-3, and
-# the same step with the points in another order (`permuted`) moves a tensor by up to 3.2e-3.
+# tensors on other CPUs: measured on one AMD EPYC (AVX-512) under four instruction-set profiles
+# (tools/isa_caps.py: native, avx2, avx, sse4_2), ours is up to 6.8e-3 from the exact step (48-72
+# tensors above 1e-3), and the same step with the points in another order (`permuted`) moves a
+# tensor by up to 3.9e-3 on one machine.
 # What moves between CPUs is the order and width of the float32 sums (XLA:CPU vectorises
 # reductions 4, 8 or 16 wide; the convolutions' weight gradients add over 20,000 x 3 points; BN
 # statistics add over every point), fused multiply-adds (AVX2 and up) and XLA's exp / log / tanh
-# approximations, amplified by the network's few ill-conditioned tensors (the deepest heads' BN
-# and channel attention, whose gradients are small differences of large sums); segment-max ties
-# and OHEM's top-k cut turn a last-bit change into another point's gradient. So each tensor is
+# approximations; which tensors they hit hardest changes from profile to profile (the worst:
+# `bev_net.res2.2.layer.1.bias` native, `header_bev.3.channel_att.cnet.1` avx2,
+# `res1_unbalance_conv.layer7x3.0.weight` avx, `point_pre.layer.0.layer.0.weight` sse4_2), so a
+# per-tensor bound taken from one machine is no bound. So each tensor is
 # held to its own float32 resolution measured on the machine that runs the test: the larger of
 # their float32 error and the distance between our two float32 evaluations of the step (points
 # in order and permuted), at least GRAD_TOL; both of our evaluations must lie within
-# FLOAT32_FACTOR of it. A bug is the same in both orders and absent from theirs, so it stands out
-# (test_a_wrong_gradient_is_caught: a sampler that drops the locations' gradient). One tensor is exactly zero in exact arithmetic (the point encoder's input-BN
-# bias: a constant shift that the next BN removes); where the exact norm is below ZERO_REL x the
-# global norm, every float32 gradient must be below ZERO_ABS x the global norm instead.
+# FLOAT32_FACTOR of it (measured: at most 1.39-2.14 of the 4 on the four profiles). A bug is the
+# same in both orders and absent from theirs, so it stands out (test_a_wrong_gradient_is_caught: a
+# sampler that drops the locations' gradient, 250x past the bound). One tensor is exactly zero in
+# exact arithmetic (the point encoder's input-BN bias: a constant shift that the next BN
+# removes); where the exact norm is below ZERO_REL x the global norm, every float32 gradient must
+# be below ZERO_ABS x the global norm instead.
 FLOAT32_FACTOR, ZERO_REL, ZERO_ABS = 4.0, 1e-12, 1e-6
 
 
