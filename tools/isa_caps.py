@@ -12,8 +12,9 @@ transcendental functions on the host: the window's range-view angles) and numba'
 voting kernels). `test` runs the tests that compare numbers against a recording
 (TESTS) under each profile and prints one line per profile; `softmax` records the four golden
 streams of tests/record_segment_golden.py under each profile and prints how far their softmax
-and labels move from the first profile's. A profile cannot raise what the CPU has: `avx512` is
-`native` on a CPU without AVX-512. Each profile's whole pytest output goes to OUT/PROFILE.log.
+and labels move from the first profile's. A profile can only lower what the CPU has: on a CPU
+without AVX-512, `native` and `avx2` are the same. Each profile's pytest output goes to
+OUT/PROFILE.log.
 """
 from __future__ import annotations
 

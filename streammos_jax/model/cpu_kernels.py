@@ -3,8 +3,9 @@
 One kernel so far: the weight gradient of NHWC convolutions (`conv_weight_grad`), which
 model/conv_grad.py uses on the CPU backend. The shared library is compiled once per machine
 with the system's C++ compiler (`$CXX`, else g++, c++ or clang++; 5-15 s) against jaxlib's XLA
-FFI headers, with `-march=native` (`$STREAMMOS_KERNEL_MARCH` names another target, e.g. `x86-64-v2`,
-to reproduce another machine's instruction set; tests/test_isa_caps.py), and kept in a cache folder (`$STREAMMOS_KERNEL_CACHE`, else
+FFI headers, with `-march=native` (`$STREAMMOS_KERNEL_MARCH` names another target, e.g.
+`x86-64-v2`, to reproduce another machine's instruction set: tools/isa_caps.py), and kept in a
+cache folder (`$STREAMMOS_KERNEL_CACHE`, else
 `$XDG_CACHE_HOME/streammos_jax`, else ~/.cache/streammos_jax) under a name hashed from the
 source, the jaxlib version, the compiler, its flags and the CPU's feature flags, so a change of
 any of them builds anew. Where no compiler works, `available()` is False (one warning says
