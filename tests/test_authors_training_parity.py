@@ -286,7 +286,7 @@ def test_loss_terms(run):
 # tensors on other CPUs: measured on one AMD EPYC (AVX-512) under four instruction-set profiles
 # (tools/isa_caps.py: native, avx2, avx, sse4_2), ours is up to 6.8e-3 from the exact step (48-72
 # tensors above 1e-3), and the same step with the points in another order (`permuted`) moves a
-# tensor by up to 3.9e-3 on one machine.
+# tensor by as much as 3.9e-3 on one machine.
 # What moves between CPUs is the order and width of the float32 sums (XLA:CPU vectorises
 # reductions 4, 8 or 16 wide; the convolutions' weight gradients add over 20,000 x 3 points; BN
 # statistics add over every point), fused multiply-adds (AVX2 and up) and XLA's exp / log / tanh
