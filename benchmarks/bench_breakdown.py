@@ -316,8 +316,8 @@ def main() -> None:
   ap.add_argument("--cpu-library", default="eigen", help="config.cpu_library (xla_options.py)")
   ap.add_argument("--micro", action="store_true", help="also the micro-benchmarks of docs/SPEED.md")
   a = ap.parse_args()
-  from streammos_jax import cli
-  cli.enable_compilation_cache()   # a rerun loads the compiled steps
+  from streammos_jax.xla_options import enable_compilation_cache
+  enable_compilation_cache()   # a rerun loads the compiled steps
   print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPUs, load average "
         f"{os.getloadavg()[0]:.1f}")
   tmp = tempfile.mkdtemp(prefix="bench_breakdown_data_")

@@ -41,11 +41,11 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from configs import small, streammos_v  # noqa: E402
-from streammos_jax import cli  # noqa: E402
 from streammos_jax.xla_options import compiler_options  # noqa: E402
 from streammos_jax.data.dataset import SemanticKittiSequences  # noqa: E402
 from streammos_jax.data.loader import TrainLoader  # noqa: E402
 from streammos_jax.model.dummy import random_window  # noqa: E402
+from streammos_jax.synthetic.simulate import ensure_generated  # noqa: E402
 from streammos_jax.training import optim  # noqa: E402
 from streammos_jax.training.train_step import (create_state, data_mesh, jit_train_step,  # noqa: E402
                                                make_train_step, put_batch)
@@ -80,7 +80,7 @@ def bench_small(steps: int, root: str | None) -> dict:
   config = small.get_config()
   if root:
     config.data.root = root
-  cli.ensure_data(config)
+  ensure_generated(config)
   ds = SemanticKittiSequences(config.data.root, list(config.data.train_sequences), config)
   state, step, mesh = _step_fn(config)
   loader = TrainLoader(ds, config.train.batch_size, seed=0, num_workers=config.data.num_workers,
@@ -100,7 +100,7 @@ def bench_train_py(steps: int, root: str | None) -> dict:
   config = small.get_config()
   if root:
     config.data.root = root
-  cli.ensure_data(config)
+  ensure_generated(config)
   config.train.max_steps = steps + 1
   config.train.log_every = 1
   config.train.val_frames = 1

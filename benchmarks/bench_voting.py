@@ -146,8 +146,8 @@ def main() -> None:
   ap.add_argument("--repeats", type=int, default=3)
   ap.add_argument("--no-network", action="store_true")
   args = ap.parse_args()
-  from streammos_jax import cli
-  cli.enable_compilation_cache()   # a rerun loads the compiled steps
+  from streammos_jax.xla_options import enable_compilation_cache
+  enable_compilation_cache()   # a rerun loads the compiled steps
   from streammos_jax.synthetic.simulate import generate
   tmp = tempfile.mkdtemp(prefix="bench_voting_")
   n = 8 + args.frames

@@ -11,7 +11,7 @@ were tried and rejected: 1 epoch at batch 4 left the full StreamMOS-V at 27.7 ra
 loss had not started to fall; BEV-only models were at 79), 1 epoch at batch 2 at 72.6.
 Rows are comparable within one budget only; configs/small.py runs the same tables at full budget.
 """
-from configs import small
+from streammos_jax.configs import small
 
 
 def get_config():

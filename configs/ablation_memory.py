@@ -12,7 +12,7 @@ It is also the budget of "Does the memory work?" (docs/RESULTS.md), one change o
 
     python -m streammos_jax.experiments --table memory --config configs/ablation_memory.py --workdir runs/memory
 """
-from configs import small
+from streammos_jax.configs import small
 
 
 def get_config():

@@ -17,12 +17,12 @@ tune or select: the real-data table is a measurement (docs/RESULTS.md).
 A curriculum: stage 1 starts from the small model's stage-1 weights (`train.init_from = "ckpt"`,
 training/warm_start.py; the network is the same, the memory embedding is resized from 16 x 16 to
 32 x 32 tokens), because one epoch at this scale is not enough to learn motion from scratch: a
-fresh start (seed 0, `--config.train.init_from=""`) ended its 108 steps with the point loss where
+fresh start (seed 0, `--set train.init_from=""`) ended its 108 steps with the point loss where
 it began (cross-entropy 1.38 at step 20, 1.21 at 108) and a simulated-val moving IoU of 0.0. So
 the kitti model costs the small model's training (~16-57 min here) plus its own.
 
 Measured: a stage-1 step (B = 4, T = 3, 20k points) took 13.3 s on this CPU with nothing else
-running before the CPU library switch (`--config.train.max_steps=5`, steps 2-5), so one
+running before the CPU library switch (`--set train.max_steps=5`, steps 2-5), so one
 epoch (9 x 48 runs / 4 = 108 steps) is about 24 min; the fresh seed-0 run took 2340 s wall, ~540 s
 of it paused for benchmarks (validation included, other jobs sharing the CPU). The fine-tuned
 runs and their real-data result: docs/RESULTS.md, "Real SemanticKITTI scans". With the CPU
@@ -30,7 +30,7 @@ convolution gradients (model/conv_grad.py; docs/SPEED.md section 5) the step on 
 fixed random batch of these shapes takes 9.35 s min / 9.56 s median against 10.70 / 13.48 s
 before, in one alternating run (`python benchmarks/bench_conv_grad.py --only kitti_cpu`).
 """
-from configs import small, streammos_v
+from streammos_jax.configs import small, streammos_v
 
 
 def get_config():

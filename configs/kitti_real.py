@@ -1,13 +1,14 @@
 """StreamMOS-V fine-tuned on real SemanticKITTI scans, mixed with simulated windows, on this 2-core CPU.
 
+    export STREAMMOS_SHARED=../shared                                            # data/, reference/ (config/paths.py)
     python train.py --stage 1                                                    # the small model, ckpt/ (first)
     python train.py --stage 1 --config configs/kitti_real.py --workdir ckpt_real
     python train.py --stage 2 --config configs/kitti_real.py --workdir ckpt_real
-    python -m streammos_jax.evaluation.real_table --checkpoint ckpt_real         # mini 04, 05, 07 only
+    streammos-real-table --checkpoint ckpt_real                                  # mini 04, 05, 07 only
 
 Deltas from configs/small.py, whose network, 64 m crop and range view it keeps (the small model's
 weights go in unchanged; real scans are cropped to +-32 m): the training runs come from the 60 real
-labelled scans of ../shared/data/semantickitti-train (sequences 00, 01, 02, 03, 06, 10; 48 runs of
+labelled scans of $STREAMMOS_SHARED/data/semantickitti-train (sequences 00, 01, 02, 03, 06, 10; 48 runs of
 T = 3 windows) and half of every epoch from the simulator's small-preset training runs
 (`data.mix_fraction = 0.5`: 392 simulated runs once each, the real runs cycled to as many
 samples: 784 samples, 196 steps an epoch), so that the motion the simulator taught is kept while
@@ -16,7 +17,7 @@ used (`train_frame_list = "all"`: the authors' list keeps 1 of sequence 03's 10 
 and static real structure is what the simulator-only model calls moving). Copy-paste is the
 authors' (`copy_paste_draw = "class"`, objects of at least 10 points, from the real training
 scans' instances). Stage 1 starts from the small model's stage-1 weights (`train.init_from =
-"ckpt"`; `--config.train.init_from=ckpt_kitti` starts from kitti_cpu's stage 1, its memory
+"ckpt"`; `--set train.init_from=ckpt_kitti` starts from kitti_cpu's stage 1, its memory
 embedding resized) at half the small model's learning rate, 0.5 epoch (98 steps), decayed x0.1
 after 0.4 epoch (step 78); stage 2 trains the movable head for 0.2 epoch (39 steps). Validation runs once,
 at the end, on simulated val 04 (nothing is selected: the last checkpoint is the one used).
@@ -28,9 +29,9 @@ validation; 754 s wall for seed 2 (other work beside it part of the time) and 10
 second training sharing the cores. Stage 2: 82 s alone, 129-165 s shared. Real mini, three seeds
 (stage 2): raw 31.11 +- 2.66, V 31.58 +- 2.80, VI 32.75 +- 1.69 (simulator only: raw 18.48).
 """
-from configs import small
+from streammos_jax.configs import small
 
-REAL_TRAIN = "../shared/data/semantickitti-train"
+REAL_TRAIN = "$STREAMMOS_SHARED/data/semantickitti-train"   # config/paths.py
 
 
 def get_config():

@@ -12,7 +12,7 @@ scans": stage 1 1186 s and stage 2 163 s wall with a second training sharing the
 point of real mini called moving (raw / V / VI 0.00) and simulated val 0.00: in this budget the
 real scans alone teach no motion.
 """
-from configs import kitti_real
+from streammos_jax.configs import kitti_real
 
 
 def get_config():

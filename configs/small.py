@@ -5,9 +5,9 @@
     python evaluate.py --checkpoint ckpt/
 
 Only the deltas from configs/streammos_v.py: a 64 m crop at 0.5 m BEV cells, the simulator's
-32-beam sensor, fewer points and channels. Expected result: see README (measured numbers).
+32-beam sensor, fewer points and channels. Expected result: README, "Results" (measured numbers).
 """
-from configs import streammos_v
+from streammos_jax.configs import streammos_v
 
 
 def get_config():
@@ -45,7 +45,7 @@ def get_config():
   c.eval.voxel_size = (64.0 / 128, 64.0 / 128, 0.2)
   c.eval.tta = False                  # the one deviation switch off here: 4 flips cost 4x on this CPU
   # The training recipe every CPU result was measured with (README, docs/RESULTS.md); the paper
-  # config has the authors' (README deviations table; tests/test_authors_training_parity.py).
+  # config has the authors' (docs/DEVIATIONS.md; tests/test_authors_training_parity.py).
   c.model.bn_running_var = "biased"
   c.model.scatter_ties = "split"
   c.train.replicas = 1

@@ -1,7 +1,7 @@
 """StreamMOS-V, the paper's configuration, for SemanticKITTI on a GPU (SPEC sections 1-8).
 
-    python train.py --stage 1 --config configs/streammos_v.py --config.data.root=/path/to/SemanticKITTI
-    python train.py --stage 2 --config configs/streammos_v.py --config.data.root=/path/to/SemanticKITTI
+    python train.py --stage 1 --config streammos_v --set data.root=/path/to/SemanticKITTI
+    python train.py --stage 2 --config streammos_v --set data.root=/path/to/SemanticKITTI
     python evaluate.py --checkpoint ckpt/
 
 Expected (paper, SemanticKITTI val 08): moving IoU 78.3 (V), 81.6 (VI*). Not reproduced here:
@@ -38,6 +38,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.data.eval_points = 160_000      # smallest evaluation pad size (larger scans: buckets, dataset.py)
   c.data.run_length = 3             # T windows per training sample (memory streamed through them)
   c.data.train_frame_list = "authors"   # stage 1 on SemanticKITTI: the authors' frame list [code]; "all"
+  c.data.frame_list_file = "$STREAMMOS_SHARED/reference/train_split_dynamic_pointnumber.txt"  # that list
   c.data.missing_sequences = "warn"     # a listed sequence the root lacks: one line, trained without; "error"
   c.data.val_root = ""                  # folder of data.val_sequences ("": data.root)
   c.data.mix_root = ""                  # a second folder mixed into training (configs/kitti_real.py: the simulator)
@@ -81,7 +82,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.model.aux_mem_next = False        # ours: a 4th aux head reads frame t's BEV labels off the memory entering it
   c.model.freeze_stage1 = False       # stage 2: all but the movable head in inference mode
   c.model.scan_unroll = None          # None: unrolled in training (fast convolution gradients on XLA:CPU)
-  # Deviation switches (README "Deviations from the authors' code"); the defaults are the authors'.
+  # Deviation switches (docs/DEVIATIONS.md); the defaults are the authors'.
   c.model.acb_final_relu = True       # ACB ends with ReLU(out + x) [code]; False: out + x (paper eq. 2)
   c.model.grid_align_corners = True   # B2P / R2P: grid_sample(align_corners=True) at coord * scale [code]
   c.model.cell_rounding = "trunc"     # P2B / P2R cell index int(coord) [code]; "floor" drops (-1, 0)

@@ -2,7 +2,7 @@
 
     pytest tests/   (used by the tests; not meant to give a useful IoU)
 """
-from configs import small
+from streammos_jax.configs import small
 
 
 def get_config():

@@ -22,27 +22,17 @@ import warnings
 
 import jax
 
-CPU_LIBRARIES: dict[str, dict[str, str] | None] = {
+CPU_LIBRARIES: dict[str, dict[str, str] | None] = {   # keys: config.schema's cpu_library
     "xla_default": None,
     "eigen": {"xla_cpu_experimental_ynn_fusion_type": ""},   # no op is handed to YNNPACK
 }
 DEFAULT = "eigen"
 
 
-def library_of(config) -> str:
-  """The config's CPU library (`cpu_library`)."""
-  lib = config.cpu_library
-  if lib not in CPU_LIBRARIES:
-    raise ValueError(f"cpu_library={lib!r}: expected one of {sorted(CPU_LIBRARIES)}")
-  return lib
-
-
 def compiler_options(config=None, library: str | None = None,
                      backend: str | None = None) -> dict[str, str] | None:
   """`jax.jit(..., compiler_options=...)` for the config's library on the current backend."""
-  lib = library if library is not None else (library_of(config) if config is not None else DEFAULT)
-  if lib not in CPU_LIBRARIES:
-    raise ValueError(f"cpu_library={lib!r}: expected one of {sorted(CPU_LIBRARIES)}")
+  lib = library if library is not None else (config.cpu_library if config is not None else DEFAULT)
   if (backend or jax.default_backend()) != "cpu" or CPU_LIBRARIES[lib] is None:
     return None
   opts = CPU_LIBRARIES[lib]

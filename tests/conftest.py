@@ -9,6 +9,8 @@ import pytest
 from streammos_jax.data import kitti_io
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# The real data and references beside the checkout (config/paths.py); a user sets it themselves.
+os.environ.setdefault("STREAMMOS_SHARED", os.path.join(os.path.dirname(REPO_ROOT), "shared"))
 
 
 def pytest_configure(config):
@@ -34,13 +36,19 @@ def pytest_configure(config):
 # module fixtures are built once; the files that hold a paper-size network (several GB each) share
 # one worker, so that two of them never run at once on this 24 GB machine.
 PAPER_SIZE_FILES = ("test_authors_parity.py", "test_authors_training_parity.py", "test_real_training.py",
-                    "test_real_table.py", "test_convert_torch.py")
+                    "test_convert_torch.py")
+# The files that read the tiny trained checkpoints (the session fixtures stage1_workdir and
+# two_stage_workdir below) share a worker too, so that the tiny training runs once, not per worker.
+TINY_CHECKPOINT_FILES = ("test_evaluate.py", "test_pipeline.py", "test_segmenter.py", "test_bags.py",
+                         "test_memory_research.py", "test_training.py", "test_real_table.py")
 
 
 def pytest_collection_modifyitems(config, items):
   for item in items:
     name = os.path.basename(str(item.fspath))
-    item.add_marker(pytest.mark.xdist_group("paper_size" if name in PAPER_SIZE_FILES else name))
+    group = ("paper_size" if name in PAPER_SIZE_FILES else
+             "tiny_checkpoint" if name in TINY_CHECKPOINT_FILES else name)
+    item.add_marker(pytest.mark.xdist_group(group))
 
 
 # A realistic, non-identity LiDAR-to-camera transform (KITTI-like axes swap + offset).

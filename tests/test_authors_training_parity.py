@@ -43,9 +43,9 @@ from conftest import REPO_ROOT
 REF = os.environ.get("STREAMMOS_AUTHORS_PARITY") or os.path.join(
     REPO_ROOT, "..", "shared", "reference", "authors-parity")
 GOLDEN = os.path.join(REPO_ROOT, "tests", "data", "authors_train_golden_stage{}.npz")
-pytestmark = pytest.mark.skipif(
+pytestmark = [pytest.mark.slow, pytest.mark.skipif(
     not os.path.isfile(os.path.join(REF, "state_dict_stage1.npz")),
-    reason=f"authors' converted weights not found at {REF} (../shared absent)")
+    reason=f"authors' converted weights not found at {REF} (../shared absent)")]
 
 LOSS_TOL, GRAD_TOL, PARAM_TOL = 1e-4, 1e-3, 1e-5
 T = 3

@@ -143,6 +143,7 @@ def test_other_convolutions_keep_xla():
   assert conv_grad.plain_nhwc(x, k, (1, 1), "SAME", None, None, ("NCHW", "OIHW", "NCHW"), 1) is None
 
 
+@pytest.mark.slow
 @needs_kernels
 def test_downsample_block_gradients_equal_xla():
   """Through the model's block (3x3 stride 2 + 1x1 + BN + max-pool), against a plain-XLA block."""
@@ -216,6 +217,7 @@ def test_strided_input_gradient_subpixel(case):
       lambda g_, k_: conv_grad.input_grad_subpixel(g_, k_, s, pads, (h, w)))(g, k)))
 
 
+@pytest.mark.slow
 @needs_kernels
 def test_builds_from_an_empty_cache(tmp_path):
   """A fresh machine: the library is compiled into an empty cache folder, and found there next time."""

@@ -165,7 +165,8 @@ def test_authors_frame_list_filters_training_runs(tiny_root, tiny_config, tmp_pa
   ds = SemanticKittiSequences(tiny_root, ["00", "01"], tiny_config, run_frames=frames)
   assert sorted(ds._runs) == [("00", 3), ("00", 5), ("01", 4)]
   tiny_config.data.root = tiny_root
-  tiny_config.data.train_frame_list = str(lst)
+  tiny_config.data.train_frame_list = "authors"
+  tiny_config.data.frame_list_file = str(lst)
   assert frame_list.train_frames(tiny_config) == frames        # real layout: applied
   (tmp_path / "bad.txt").write_text("00 x\n")
   with pytest.raises(kitti_io.DataError, match="bad.txt:1"):
@@ -175,8 +176,9 @@ def test_authors_frame_list_filters_training_runs(tiny_root, tiny_config, tmp_pa
 
 
 def test_authors_frame_list_file_is_read(tmp_path):
+  from streammos_jax.config import reference_config, resolve_path
   from streammos_jax.data import frame_list
-  path = frame_list.authors_list_path()
+  path = resolve_path(reference_config().data.frame_list_file, "data.frame_list_file")
   if not os.path.isfile(path):
     pytest.skip(f"{path} absent (../shared)")
   frames = frame_list.read_frame_list(path)

@@ -296,7 +296,8 @@ def test_sequence_start_future_mirrors_the_run(tiny_root, tiny_config):
   fut._frame = lambda seq, idx: read.append(idx) or orig(seq, idx)
   fut.train_sample(fut._runs.index(("00", 0)), np.random.default_rng(0))
   assert sorted(set(read)) == list(range(0, need + 1))
-  with pytest.raises(ValueError, match="sequence_start"):
-    bad = tiny_config.copy_and_resolve_references()
-    bad.data.sequence_start = "past"
-    SemanticKittiSequences(tiny_root, ["00"], bad)
+  bad = tiny_config.copy_and_resolve_references()
+  bad.data.sequence_start = "past"
+  from streammos_jax.config import validate
+  with pytest.raises(ValueError, match="data.sequence_start='past': expected one of 'future', 'repeat'"):
+    validate(bad, "config")

@@ -51,6 +51,7 @@ def test_stage1_checkpoint_gives_raw_and_v(trained):
   assert result["timing_ms"]["network_median"] > 0 and result["timing_ms"]["voting_median"] >= 0
 
 
+@pytest.mark.slow
 def test_unlabelled_sequence_writes_predictions_only(trained, tiny_root, tmp_path):
   root = str(tmp_path / "nolabels")
   shutil.copytree(os.path.join(tiny_root, "sequences", "01"), os.path.join(root, "sequences", "07"))
@@ -71,6 +72,7 @@ def _one_line_error(r, *needles):
     assert n in err[0], err[0]
 
 
+@pytest.mark.slow
 def test_bad_inputs_give_one_line_errors(trained, tiny_root, tmp_path):
   _one_line_error(run_cli(["evaluate.py", "--checkpoint", str(tmp_path / "nope")]), "not found")
   # A checkpoint from another config.
@@ -92,6 +94,7 @@ def test_bad_inputs_give_one_line_errors(trained, tiny_root, tmp_path):
   _one_line_error(run_cli(["evaluate.py", "--checkpoint", trained, "--set", "eval.nope=3"]), "eval.nope")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(sample_root() is None, reason="../shared/data/semantickitti-sample not found")
 def test_real_sample_one_label_per_input_point(tmp_path):
   """Every frame of the real sample (about 124k points, more than data.eval_points = 4096: the
@@ -126,6 +129,7 @@ def _shrunk_root(tiny_root: str, tmp_path) -> str:
   return root
 
 
+@pytest.mark.slow
 def test_scans_larger_than_eval_points_use_buckets(trained, tiny_root, tmp_path):
   """Scans above data.eval_points are padded to buckets (here 384 and 256 for eval_points 100):
   no error, one compilation per bucket, and the same per-point labels as one large pad size."""

@@ -28,6 +28,7 @@ def table_run(tiny_root, tmp_path_factory):
   return base, workdir, summary
 
 
+@pytest.mark.slow
 def test_runner_writes_both_rows(table_run):
   _, workdir, summary = table_run
   out = os.path.join(workdir, "smoke")
@@ -47,6 +48,7 @@ def test_runner_writes_both_rows(table_run):
   assert "paper SemanticKITTI val IoU" in md
 
 
+@pytest.mark.slow
 def test_runner_skips_finished_variant(table_run):
   base, workdir, first = table_run
   path = os.path.join(workdir, "smoke", "seed0", "result.json")
@@ -110,6 +112,7 @@ def probes(tiny_root):
   return out
 
 
+@pytest.mark.slow
 def test_gradient_probe_shape_and_finite(probes):
   g = probes["deform"]
   assert g["ks"] == [1, 2, 3]
@@ -121,6 +124,7 @@ def test_gradient_probe_shape_and_finite(probes):
   assert np.isfinite(g["loss_mean"])
 
 
+@pytest.mark.slow
 def test_no_fusion_means_zero_memory_gradient(probes):
   assert all(v == 0.0 for v in probes["none"]["grad_norm_mean"].values())
   assert all(v > 0.0 for v in probes["deform"]["grad_norm_mean"].values())

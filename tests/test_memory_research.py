@@ -73,6 +73,7 @@ def _windows(tiny_root, c, n=2):
   return [ds.window("00", i, mode="eval") for i in ds.sequence_frames("00")[:n]]
 
 
+@pytest.mark.slow
 def test_attention_probe_known_answer(tiny_root, tiny_variables):
   """Layer 0's sampling locations are ref + query @ W_off + b: replacing the query moves them by
   exactly (delta query) @ W_off, whatever the value map."""
@@ -118,6 +119,7 @@ def test_hide_past_frames():
   assert 0 < hidden.sum() < 8
 
 
+@pytest.mark.slow
 def test_memory_prediction_head(tiny_root, tiny_config):
   """model.aux_mem_next adds a 4th aux head on the memory entering the frame; its loss reaches
   that memory (and without the switch the parameters are the authors' set)."""

@@ -124,6 +124,7 @@ def test_scan_equals_steps(setup):
                          np.asarray(jax.tree_util.tree_leaves(bs0)[0]))
 
 
+@pytest.mark.slow
 def test_training_scan_is_unrolled_for_every_run_length(setup):
   """Training lowers to straight-line code for T = 1 too (a length-1 lax.scan with unroll=True is
   a rolled while loop, whose backward is ~10x slower on XLA:CPU), and T = 1 equals one step."""
@@ -160,6 +161,7 @@ def test_compiles_once_and_eval_160k(setup):
   assert np.isfinite(np.asarray(out["motion_BxPx3"])).all()
 
 
+@pytest.mark.slow
 def test_gradients_finite_and_nonzero(setup):
   v, windows = setup
   rs = np.random.RandomState(1)
@@ -179,6 +181,7 @@ def test_gradients_finite_and_nonzero(setup):
   assert "movable_head" in g
 
 
+@pytest.mark.slow
 def test_none_fusion_memory_gradient_is_zero():
   c = _tiny(fusion="none", head2=False)
   w = random_window(c, 1, 256, seed=5)

@@ -224,6 +224,7 @@ def test_pose_modes(tiny_root, tmp_path):
     runner.resolve_poses(source.open_folder(str(tmp_path / "np")), str(tmp_path / "c"), "file", False, 100.0)
 
 
+@pytest.mark.slow
 def test_tiny_ply_without_poses_or_intensity(stage1_workdir, tiny_root, tmp_path, capsys):
   """PLY scans without intensity and poses: labels, poses.txt, static scans and a recording."""
   seq = os.path.join(tiny_root, "sequences", "00")
@@ -291,6 +292,7 @@ def real_runs(stage1_workdir, tmp_path_factory):
   return runs
 
 
+@pytest.mark.slow
 @needs_sample
 def test_real_kiss_icp_trajectory_within_10cm(real_runs):
   est = kitti_io.read_poses(real_runs["est"]["out"])      # OUT/poses.txt + OUT/calib.txt round trip
@@ -302,6 +304,7 @@ def test_real_kiss_icp_trajectory_within_10cm(real_runs):
                              kitti_io.read_calib(os.path.join(SEQ, "calib.txt"))["Tr"], atol=1e-9)
 
 
+@pytest.mark.slow
 @needs_sample
 def test_real_estimated_poses_give_the_same_iou_and_labels(real_runs):
   s_est, s_true = real_runs["est"]["summary"], real_runs["true"]["summary"]
@@ -319,12 +322,14 @@ def test_real_estimated_poses_give_the_same_iou_and_labels(real_runs):
   assert agree >= 0.97 and overlap >= 0.75
 
 
+@pytest.mark.slow
 @needs_sample
 def test_real_sensor_fit_warns_for_the_tiny_config(real_runs):
   warns = real_runs["true"]["summary"]["warnings"]
   assert len(warns) == 1 and "points per scan" in warns[0] and "16 x 256" in warns[0]
 
 
+@pytest.mark.slow
 @needs_sample
 def test_real_static_scans_and_recording(real_runs):
   out = real_runs["est"]["out"]
@@ -342,6 +347,7 @@ def test_real_static_scans_and_recording(real_runs):
   assert rows["world/ego/points"] == 10 and rows["world/ego/error"] == 3 and rows["timing/network_ms"] == 10
 
 
+@pytest.mark.slow
 @needs_sample
 def test_real_pcd_and_ply_copies_give_the_same_labels(real_runs, stage1_workdir, capsys):
   """Scans 0-2 as .pcd and .ply (binary, ASCII, binary) with the first 3 true poses."""

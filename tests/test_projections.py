@@ -1,3 +1,4 @@
+import pytest
 """Projections and resize against straightforward NumPy loops (SPEC 3, 5)."""
 import math
 
@@ -152,6 +153,7 @@ def test_tie_rules_known_answer():
       np.testing.assert_allclose(np.asarray(grad_jit).reshape(-1), expect)
 
 
+@pytest.mark.slow
 def test_scatter_gradient_under_jit_behind_batch_norm():
   """The scatter's gradient inside one jitted program whose features come from BN + ReLU (the
   point encoder) equals the chain rule through the features computed apart. XLA:CPU recomputes

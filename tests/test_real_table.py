@@ -25,6 +25,7 @@ def table(two_stage_workdir, tiny_root, tmp_path_factory):
   return real_table(config, variables, [(tiny_root, ["00"]), (other, ["05"])], progress=False)
 
 
+@pytest.mark.slow
 def test_table_numbers_are_one_confusion(table):
   assert table["frames"] == 10 and table["labelled_frames"] == 8 and table["compilations"] == 1
   assert table["variants"] == ["raw", "V", "VI"] and table["sequences"] == ["00", "05"]
@@ -54,13 +55,15 @@ def test_markdown_rows(table):
   assert "| VI (VBV+IBV) | — |" in format_markdown(stage1)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(sample_root() is None or not os.path.isdir(os.path.join(MINI, "sequences", "04")),
                     reason="real SemanticKITTI folders not found under ../shared/data")
 def test_cli_on_real_folders(two_stage_workdir, tmp_path):
   """The baseline (no compilation) through the CLI's default real folders, two frames each."""
   out = str(tmp_path / "real.json")
   r = run_cli(["-m", "streammos_jax.evaluation.real_table", "--baseline", "--checkpoint", two_stage_workdir,
-               "--max-frames", "2", "--json", out, "--no-progress"])
+               "--max-frames", "2", "--json", out, "--no-progress"],
+              env_extra={"STREAMMOS_SHARED": os.path.join(REPO_ROOT, "..", "shared")})
   assert r.returncode == 0, r.stderr
   result = json.load(open(out))
   assert result["method"] == "distance_baseline" and result["labelled_frames"] == 4
@@ -72,7 +75,7 @@ def test_cli_on_real_folders(two_stage_workdir, tmp_path):
 
 def test_cli_errors(two_stage_workdir, tmp_path):
   r = run_cli(["-m", "streammos_jax.evaluation.real_table", "--baseline", "--config", "configs/tiny.py",
-               "--sample-root", str(tmp_path / "nope")])
+               "--sample-root", str(tmp_path / "nope"), "--mini-root", str(tmp_path / "nope-mini")])
   err = r.stderr.strip().splitlines()
   assert r.returncode == 1 and len(err) == 1 and "nope" in err[0] and "Traceback" not in r.stderr
   r = run_cli(["-m", "streammos_jax.evaluation.real_table"])

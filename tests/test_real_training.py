@@ -283,7 +283,7 @@ def test_evaluate_reads_val_and_test_from_val_root():
   from streammos_jax.data.training_data import split_root
   c = kitti_real.get_config()
   assert split_root(c, "val") == split_root(c, "test") == "data/synthetic"
-  assert split_root(c, "train") == c.data.root == "../shared/data/semantickitti-train"
+  assert split_root(c, "train") == c.data.root == "$STREAMMOS_SHARED/data/semantickitti-train"
   s = small.get_config()
   assert split_root(s, "val") == s.data.root == "data/synthetic"
 
@@ -291,7 +291,8 @@ def test_evaluate_reads_val_and_test_from_val_root():
 @needs_train
 def test_real_table_leaves_the_sample_out_for_a_model_trained_on_it(tmp_path):
   from configs import kitti_real, small
-  from streammos_jax.evaluation.real_table import DEFAULT_SAMPLE, trained_on_sample
+  from streammos_jax.evaluation.real_table import trained_on_sample
+  DEFAULT_SAMPLE = os.path.join(REPO_ROOT, "..", "shared", "data", "semantickitti-sample")
   if not os.path.isdir(os.path.join(DEFAULT_SAMPLE, "sequences", "00")):
     pytest.skip("../shared/data/semantickitti-sample absent")
   c = kitti_real.get_config()
@@ -303,3 +304,4 @@ def test_real_table_leaves_the_sample_out_for_a_model_trained_on_it(tmp_path):
   c.data.mix_fraction = 0.0
   assert not trained_on_sample(c, DEFAULT_SAMPLE)
   assert not trained_on_sample(small.get_config(), DEFAULT_SAMPLE)
+  assert trained_on_sample(kitti_real.get_config(), DEFAULT_SAMPLE)   # $STREAMMOS_SHARED/... (conftest sets it)

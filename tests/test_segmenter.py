@@ -82,6 +82,7 @@ def test_reset_rules(seg_parts, tiny_root):
   assert not np.array_equal(results["never"][1], probs_fresh)  # the memory ran on
 
 
+@pytest.mark.slow
 def test_variants_and_bad_input(seg_parts, stage1_workdir):
   config, variables = seg_parts
   seg = Segmenter(config, variables, variants=("raw", "V", "VI", "I"))
@@ -123,6 +124,7 @@ def test_top_level_import():
   assert streammos_jax.Segmenter is Segmenter
 
 
+@pytest.mark.slow
 def test_online_example_is_the_readme_script_and_runs(stage1_workdir, tiny_root):
   import subprocess
   import sys

@@ -52,6 +52,7 @@ def _stream(cfg, variables, windows, library: str):
   return outs
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not os.path.isfile(os.path.join(REF, "state_dict_stage1.npz")),
                     reason="authors' parity reference not found (../shared absent)")
 @pytest.mark.parametrize("library", ["eigen", "xla_default"])
@@ -71,6 +72,7 @@ def test_paper_network_unchanged_on_the_authors_weights(golden, library):
   assert _rel(golden["paper/s0/motion"], golden["paper/s1/motion"]) > 1e-2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("library", ["eigen", "xla_default"])
 def test_small_network_unchanged(golden, library):
   from configs import small
@@ -135,8 +137,12 @@ def test_compiler_options_by_backend():
   assert xla_options.compiler_options(library="eigen", backend="gpu") is None
   opts = xla_options.compiler_options(library="eigen", backend="cpu")
   assert opts == {"xla_cpu_experimental_ynn_fusion_type": ""}
-  with pytest.raises(ValueError, match="cpu_library"):
-    xla_options.compiler_options(library="mkl")
+  from configs import tiny
+  from streammos_jax.config import validate
+  c = tiny.get_config()
+  c.cpu_library = "mkl"
+  with pytest.raises(ValueError, match="cpu_library='mkl': expected one of 'eigen', 'xla_default'"):
+    validate(c, "config")
   # The option reaches the compiled program: no op is handed to YNNPACK.
   f = lambda x, k: jax.lax.conv_general_dilated(x, k, (1, 1), "SAME",
                                                 dimension_numbers=("NHWC", "HWIO", "NHWC"))

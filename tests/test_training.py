@@ -43,6 +43,7 @@ def test_two_steps_finite_loss_and_files(straight):
   assert os.listdir(os.path.join(workdir, "tensorboard", "stage1"))
 
 
+@pytest.mark.slow
 def test_resume_matches_straight_run(straight, tiny_root, tmp_path):
   workdir_a, _ = straight
   workdir_b = str(tmp_path / "resumed")
@@ -55,6 +56,7 @@ def test_resume_matches_straight_run(straight, tiny_root, tmp_path):
     np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_same_seed_same_parameters(straight, tiny_root, tmp_path):
   workdir_a, _ = straight
   train(tiny_train_config(tiny_root, 2), str(tmp_path / "again"), stage=1, progress=False)
@@ -63,6 +65,7 @@ def test_same_seed_same_parameters(straight, tiny_root, tmp_path):
     np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_stage2_trains_only_the_movable_head(two_stage_workdir, tiny_root):
   workdir = two_stage_workdir
   lines = [json.loads(l) for l in open(os.path.join(workdir, "metrics_stage2.jsonl"))]
@@ -89,8 +92,9 @@ def test_stage2_frozen_mode_switch():
   c.stage2.frozen_mode = "inference"
   assert stage_config(c, 2).model.freeze_stage1 is True         # ours: running statistics
   c.stage2.frozen_mode = "bogus"
-  with pytest.raises(ValueError, match="stage2.frozen_mode"):
-    stage_config(c, 2)
+  from streammos_jax.config import validate
+  with pytest.raises(ValueError, match="stage2.frozen_mode='bogus': expected one of 'train', 'inference'"):
+    validate(c, "config")
 
 
 def _init_head(tiny_root):
@@ -102,6 +106,7 @@ def _init_head(tiny_root):
   return _leaves({"params": state.params})
 
 
+@pytest.mark.slow
 def test_missing_stage1_checkpoint_is_one_line_error(tiny_root, tmp_path):
   with pytest.raises(TrainingError, match="no stage-1 checkpoint"):
     train(tiny_train_config(tiny_root, 1), str(tmp_path / "empty"), stage=2, progress=False)
@@ -120,6 +125,7 @@ def test_bad_config_key_is_one_line_error(tmp_path):
   assert len(err) == 1 and "nope" in err[0] and "Traceback" not in r.stderr, r.stderr
 
 
+@pytest.mark.slow
 def test_two_devices_match_one_device(tiny_root):
   """One train step on the 2-device mesh (forced CPU devices, see conftest) equals one device."""
   from streammos_jax.data.dataset import SemanticKittiSequences
@@ -172,6 +178,7 @@ def _state(config, stage: int = 1):
   return create_state(c, stage, optim.lr_schedule(0.1, 2, 2, 0.01, 1, 0.1), jax.random.PRNGKey(c.seed + 7))[0]
 
 
+@pytest.mark.slow
 def test_warm_start_copies_weights_and_resizes_the_memory_embedding(stage1_workdir, tiny_root):
   from streammos_jax.training.warm_start import warm_start
   src = _leaves(_params(stage1_workdir, 1)["params"])
@@ -192,6 +199,7 @@ def test_warm_start_copies_weights_and_resizes_the_memory_embedding(stage1_workd
       np.testing.assert_array_equal(got[k], src[k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_warm_start_refuses_another_network(stage1_workdir, tiny_root, tmp_path):
   from streammos_jax.training.warm_start import WarmStartError, warm_start
   c = tiny_train_config(tiny_root, 1)

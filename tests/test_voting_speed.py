@@ -285,6 +285,7 @@ def test_dbscan_matches_sklearn_more():
                                   err_msg=f"eps={eps} min_samples={ms} n={len(pts)}")
 
 
+@pytest.mark.slow
 def test_numba_kernels_cached(tmp_path):
   """The compiled kernels go to the on-disk cache (NUMBA_CACHE_DIR here): a second process loads
   them instead of compiling, with the same labels."""

@@ -1,4 +1,4 @@
-"""The authors' PyTorch checkpoints as workdirs of this project (README "Running the authors'
+"""The authors' PyTorch checkpoints as workdirs of this project (docs/USAGE.md, "The authors'
 released weights"): `python -m streammos_jax.convert_torch --state-dict FILE --stage 1|2 --out DIR`.
 
 Library use: `load_state_dict(path)` (a `.pth` written by their training scripts, or a `.npz`

@@ -30,9 +30,6 @@ STATIC_TO_MOVING = {s: m for m, s in label_maps.MOVING_TO_STATIC.items()}
 
 # ----------------------------------------------------------------------------- geometric
 
-ORDERS = ("authors", "ours")
-
-
 @dataclasses.dataclass
 class GeomDraw:
   """One geometric augmentation: xyz' = M[:3, :3] @ xyz + M[:3, 3], plus per-point jitter.
@@ -55,8 +52,6 @@ def draw_geometric(rng: np.random.Generator, aug_cfg) -> GeomDraw:
   """Draws yaw U(+-yaw_deg), flips (p = flip_p each), scale U(scale), shift U(+-shift);
   composed in `aug_cfg.order` (default the authors')."""
   order = aug_cfg.order
-  if order not in ORDERS:
-    raise ValueError(f"data.augment.order={order!r}; expected one of {ORDERS}")
   yaw = np.deg2rad(rng.uniform(-aug_cfg.yaw_deg, aug_cfg.yaw_deg))
   c, s = np.cos(yaw), np.sin(yaw)
   rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
@@ -209,12 +204,9 @@ def speed_label(speed: float) -> int:
   return 0
 
 
-PASTE_DRAWS = ("class", "kind")   # data.augment.copy_paste_draw
-
-
 @dataclasses.dataclass(frozen=True)
 class PasteStyle:
-  """How objects and speeds are drawn (config `data.augment`; README "Deviations").
+  """How objects and speeds are drawn (config `data.augment`; docs/DEVIATIONS.md).
 
   authors [code]: a class uniformly among the classes present, then an object of it; every
   object gets |v| ~ U(0, max_speed[kind]) with max (15, 8, 3) m/s. Their classes are the eight
@@ -231,10 +223,7 @@ class PasteStyle:
   def from_config(cls, aug_cfg) -> "PasteStyle":
     if aug_cfg.copy_paste_style == "ours":
       return cls(tuple(MAX_SPEED[k] for k in KINDS), 0.6, "object")
-    balance = aug_cfg.copy_paste_draw
-    if balance not in PASTE_DRAWS:
-      raise ValueError(f"data.augment.copy_paste_draw={balance!r}; expected one of {PASTE_DRAWS}")
-    return cls(tuple(aug_cfg.copy_paste_speeds), 1.0, balance)
+    return cls(tuple(aug_cfg.copy_paste_speeds), 1.0, aug_cfg.copy_paste_draw)
 
 
 def _draw_object(bank: ObjectBank, style: PasteStyle, rng: np.random.Generator) -> BankObject:

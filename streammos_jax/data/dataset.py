@@ -4,7 +4,7 @@ A window for frame t holds frames [t, t-1, ..., t-N] (N = data.num_past_frames) 
 t with inv(P_t) @ P_{t-n}; at a sequence start, missing predecessors repeat the earliest frame.
 A training sample is a run of T = data.run_length consecutive windows, oldest first, sharing one
 augmentation draw. At a sequence start, `data.sequence_start` chooses between two rules for
-training runs (README deviations): 'repeat' (ours) starts runs at frame T - 1 and repeats the
+training runs (docs/DEVIATIONS.md): 'repeat' (ours) starts runs at frame T - 1 and repeats the
 first frame for missing predecessors; 'future' (the authors', data_StreamMOS.py) also trains on
 frames 0 .. T-2+N, whose runs mirror time: windows at t, t+1, ..., each with the frames after it
 as its "past" ([t, t+1, ..., t+N]), stacked so that a newest-first run starts at frame t.
@@ -25,9 +25,6 @@ import numpy as np
 from streammos_jax.data import augment, features, kitti_io, label_maps
 from streammos_jax.data.frames import SequenceInfo, open_sequence
 from streammos_jax.data.window import ScanFrame, eval_pad_size, eval_window  # noqa: F401 (eval_pad_size: API)
-
-
-SEQUENCE_STARTS = ("repeat", "future")
 
 
 @dataclasses.dataclass
@@ -57,8 +54,6 @@ class SemanticKittiSequences:
     self.num_past = int(config.data.num_past_frames)
     self.run_length = int(config.data.run_length)
     self.sequence_start = str(config.data.sequence_start)
-    if self.sequence_start not in SEQUENCE_STARTS:
-      raise ValueError(f"data.sequence_start={self.sequence_start!r}; expected one of {SEQUENCE_STARTS}")
     self._seqs: dict[str, SequenceInfo] = {}
     for seq in sequences:
       seq = str(seq)

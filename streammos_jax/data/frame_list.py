@@ -11,22 +11,14 @@ from __future__ import annotations
 
 import os
 
-from streammos_jax.config import REPO_ROOT
+from streammos_jax.config import resolve_path
 from streammos_jax.data.kitti_io import DataError
-
-AUTHORS_LIST = "train_split_dynamic_pointnumber.txt"
-
-
-def authors_list_path() -> str:
-  """$STREAMMOS_TRAIN_FRAME_LIST, else ../shared/reference/ beside the repository."""
-  return os.environ.get("STREAMMOS_TRAIN_FRAME_LIST") or os.path.join(
-      REPO_ROOT, "..", "shared", "reference", AUTHORS_LIST)
 
 
 def read_frame_list(path: str) -> dict[str, set[int]]:
   """{sequence: {frame index}} from a frame list file."""
   if not os.path.isfile(path):
-    raise DataError(f"{path}: training frame list not found (set STREAMMOS_TRAIN_FRAME_LIST, "
+    raise DataError(f"{path}: training frame list not found (set data.frame_list_file, "
                     "or data.train_frame_list='all')")
   out: dict[str, set[int]] = {}
   with open(path) as f:
@@ -50,4 +42,4 @@ def train_frames(config) -> dict[str, set[int]] | None:
   choice = str(config.data.train_frame_list)
   if choice == "all" or is_simulated(config.data.root):
     return None
-  return read_frame_list(authors_list_path() if choice == "authors" else choice)
+  return read_frame_list(resolve_path(str(config.data.frame_list_file), "data.frame_list_file"))

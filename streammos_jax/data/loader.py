@@ -21,7 +21,6 @@ BATCH_KEYS = {"feats_TxFxPx7": "feats_BxTxFxPx7", "valid_TxFxP": "valid_BxTxFxP"
               "mos_TxP": "mos_BxTxP", "movable_TxP": "movable_BxTxP",
               "coords_TxFxPx4": "coords_BxTxFxPx4"}
 
-EPOCH_STEPS = ("authors", "drop_last")
 
 _WORKER_DATASET = None
 
@@ -32,12 +31,11 @@ def epoch_steps(num_samples: int, batch_size: int, rule: str = "drop_last", repl
   replicas each (8,379 / 2 / 3 -> 1,397); 'drop_last' (ours): N // batch. At least 1."""
   if rule == "drop_last":
     return max(1, num_samples // batch_size)
-  if rule == "authors":
-    if batch_size % replicas:
-      raise ValueError(f"batch {batch_size} does not split into train.replicas={replicas} parts")
-    per_rank = -(-num_samples // replicas)
-    return max(1, -(-per_rank // (batch_size // replicas)))
-  raise ValueError(f"train.epoch_steps={rule!r}; expected one of {EPOCH_STEPS}")
+  assert rule == "authors", rule   # the schema's two choices
+  if batch_size % replicas:
+    raise ValueError(f"batch {batch_size} does not split into train.replicas={replicas} parts")
+  per_rank = -(-num_samples // replicas)
+  return max(1, -(-per_rank // (batch_size // replicas)))
 
 
 def _init_worker(dataset) -> None:

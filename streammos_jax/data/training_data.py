@@ -17,9 +17,6 @@ import numpy as np
 from streammos_jax.data import frame_list, kitti_io
 from streammos_jax.data.dataset import SemanticKittiSequences
 
-MISSING_POLICIES = ("warn", "error")
-
-
 @dataclasses.dataclass
 class TrainingData:
   train: "SemanticKittiSequences | MixedRuns"
@@ -94,8 +91,6 @@ def _with_root(config, root: str):
 
 def present_sequences(root: str, sequences, what: str, policy: str) -> tuple[list[str], str | None]:
   """The `sequences` that `root/sequences/` holds, and a line naming the absent ones (or None)."""
-  if policy not in MISSING_POLICIES:
-    raise ValueError(f"data.missing_sequences={policy!r}; expected one of {MISSING_POLICIES}")
   seqs = [str(s) for s in sequences]
   have = [s for s in seqs if os.path.isdir(os.path.join(root, "sequences", s))]
   absent = [s for s in seqs if s not in have]

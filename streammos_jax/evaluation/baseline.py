@@ -219,9 +219,11 @@ def _parse_threshold(text: str) -> float | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+  """`python -m streammos_jax.evaluation.baseline`: the baseline's table; returns the exit status."""
   ap = argparse.ArgumentParser(prog="python -m streammos_jax.evaluation.baseline",
                                description="Non-learned distance baseline through the StreamMOS evaluation.")
-  ap.add_argument("--config", default="configs/small.py")
+  ap.add_argument("--config", default="small", metavar="NAME|FILE",
+                  help="config name or .py file (default: small)")
   ap.add_argument("--data-root", default=None, help="default: config.data.root")
   ap.add_argument("--split", default="test", choices=("train", "val", "test"))
   ap.add_argument("--threshold", type=_parse_threshold, default=None, metavar="auto|METRES",

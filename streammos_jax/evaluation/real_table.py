@@ -1,15 +1,17 @@
 """The real-data table: a checkpoint (or the non-learned baseline) on the real SemanticKITTI scans.
 
-    python -m streammos_jax.evaluation.real_table --checkpoint ckpt/ [--json real.json] [--render DIR]
-    python -m streammos_jax.evaluation.real_table --baseline [--checkpoint ckpt/ | --config configs/small.py]
-    python -m streammos_jax.evaluation.real_table --checkpoint ckpt_real/ [--sources auto|mini|sample,mini]
+    streammos-real-table --checkpoint ckpt/ [--json real.json] [--render DIR]
+    streammos-real-table --baseline [--checkpoint ckpt/ | --config small]
+    streammos-real-table --checkpoint ckpt_real/ [--sources auto|mini|sample,mini]
 
-Streams ../shared/data/semantickitti-sample (sequence 00: 10 scans, 3 labelled; the unlabelled ones
-still pass through both memories but are not scored) and ../shared/data/semantickitti-mini
-(sequences 04, 05, 07, 10 labelled scans each) through the same evaluation as evaluate.py, with the
+Streams the real sample (`--sample-root`, default $STREAMMOS_SHARED/data/semantickitti-sample:
+sequence 00, 10 scans, 3 labelled; the unlabelled ones still pass through both memories but are
+not scored) and the real mini set (`--mini-root`, default $STREAMMOS_SHARED/data/semantickitti-mini:
+sequences 04, 05, 07, 10 labelled scans each) through the same evaluation as evaluate.py, with the
 checkpoint's own configuration (only the data root changes; real scans use the bucketed padding of
 `dataset.eval_pad_size`). A model whose training folder holds the sample's scans (configs/kitti_real.py:
-../shared/data/semantickitti-train) is measured on mini only. Prints markdown: moving IoU of raw / V / VI per sequence and overall (one
+data/semantickitti-train) is measured on mini only. Prints markdown: moving IoU of raw / V / VI per
+sequence and overall (one
 confusion matrix over all 33 labelled scans), precision and recall, and the false positives and
 false negatives by TRUE SemanticKITTI class. `--json FILE` writes the numbers.
 
@@ -26,13 +28,11 @@ import sys
 
 import numpy as np
 
+from streammos_jax.config import override_aliases
 from streammos_jax.evaluation import metric
 
 VARIANTS = ("raw", "V", "VI")   # as evaluation.run (not imported here: --help stays light)
 
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-DEFAULT_SAMPLE = os.path.join(REPO_ROOT, "..", "shared", "data", "semantickitti-sample")
-DEFAULT_MINI = os.path.join(REPO_ROOT, "..", "shared", "data", "semantickitti-mini")
 SAMPLE_SEQUENCES = ("00",)
 MINI_SEQUENCES = ("04", "05", "07")
 # The baseline's parameters as chosen on the simulator's val split (baseline.py docstring).
@@ -126,12 +126,18 @@ def trained_on_sample(config, sample_root: str) -> bool:
   """True when a training folder of the config (data.root, data.mix_root) holds the sample's
   scans: its sequence 00 starts with the same scan file."""
   import filecmp
+  from streammos_jax.config import resolve_folders
   from streammos_jax.data.training_data import training_roots
+  from streammos_jax.errors import ConfigError
   scan = os.path.join("sequences", SAMPLE_SEQUENCES[0], "velodyne", "000000.bin")
   sample = os.path.join(sample_root, scan)
+  try:
+    roots = training_roots(resolve_folders(config.copy_and_resolve_references()))
+  except ConfigError:   # a folder of $STREAMMOS_SHARED, which is unset: not the sample's
+    roots = []
   return os.path.isfile(sample) and any(
       os.path.isfile(os.path.join(r, scan)) and filecmp.cmp(os.path.join(r, scan), sample, shallow=False)
-      for r in training_roots(config))
+      for r in roots)
 
 
 def load_results(paths: list[str]) -> list[dict]:
@@ -207,33 +213,42 @@ def format_markdown(result: dict, heading: str = "") -> str:
   return "\n".join(lines)
 
 
-def _parse_args(argv):
-  p = argparse.ArgumentParser(prog="python -m streammos_jax.evaluation.real_table",
-                              description=__doc__.splitlines()[0],
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--checkpoint", default=None, help="workdir written by train.py")
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+  """The flags of argv (default sys.argv[1:]); `--config.KEY=VALUE` is read as `--set KEY=VALUE`."""
+  prog = "streammos-real-table" if os.path.basename(sys.argv[0]).startswith("streammos-real-table") \
+      else "python -m streammos_jax.evaluation.real_table"
+  p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0],
+                              formatter_class=argparse.RawDescriptionHelpFormatter,
+                              epilog="Measuring only: real scans never train, tune or select anything.")
+  p.add_argument("--checkpoint", default=None, metavar="DIR", help="workdir written by train.py")
   p.add_argument("--stage", type=int, default=None, choices=(1, 2), help="default: the newest stage")
   p.add_argument("--baseline", action="store_true",
                  help="the non-learned distance baseline instead of the network (its config: the "
                       "checkpoint's when given, else --config)")
-  p.add_argument("--config", default=None, help="config file (baseline without a checkpoint: "
-                                                "default configs/small.py)")
-  p.add_argument("--offsets", default=",".join(map(str, BASELINE_OFFSETS)),
+  p.add_argument("--config", default=None, metavar="NAME|FILE",
+                 help="config name or .py file (baseline without a checkpoint: default small)")
+  p.add_argument("--offsets", default=",".join(map(str, BASELINE_OFFSETS)), metavar="O1,O2,...",
                  help="baseline past-frame offsets (default: the simulator-val choice)")
-  p.add_argument("--threshold", type=float, default=BASELINE_THRESHOLD_M, help="baseline threshold (m)")
-  p.add_argument("--sample-root", default=DEFAULT_SAMPLE, help="real sample with sequence 00")
-  p.add_argument("--mini-root", default=DEFAULT_MINI, help="real mini set with sequences 04, 05, 07")
+  p.add_argument("--threshold", type=float, default=BASELINE_THRESHOLD_M, metavar="M",
+                 help="baseline threshold in m")
+  p.add_argument("--sample-root", default=None, metavar="DIR",
+                 help="real sample with sequence 00 (default: $STREAMMOS_SHARED/data/semantickitti-sample)")
+  p.add_argument("--mini-root", default=None, metavar="DIR",
+                 help="real mini set, sequences 04, 05, 07 (default: $STREAMMOS_SHARED/data/semantickitti-mini)")
   p.add_argument("--sources", default="auto", choices=("auto", "mini", "sample,mini"),
                  help="auto (default): mini only for a model whose training folder holds the sample's "
-                      "scans (../shared/data/semantickitti-train does), else sample and mini")
+                      "scans, else sample and mini")
   p.add_argument("--json", default=None, metavar="FILE", help="write the numbers here as JSON")
-  p.add_argument("--render", default=None, metavar="DIR", help="BEV PNGs and IoU plots (never commit them)")
+  p.add_argument("--render", default=None, metavar="DIR",
+                 help="BEV PNGs and IoU plots (KITTI licence: never commit them)")
   p.add_argument("--tta", action=argparse.BooleanOptionalAction, default=None,
                  help="4-flip test-time augmentation (default: the config's eval.tta)")
-  p.add_argument("--max-frames", type=int, default=-1, help="per folder (smoke runs)")
-  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
-  p.add_argument("--no-progress", action="store_true")
-  args = p.parse_args(argv)
+  p.add_argument("--max-frames", type=int, default=-1, metavar="N", help="per folder (smoke runs)")
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                 help="override a config value (repeatable)")
+  p.add_argument("--no-progress", action="store_true", help="no progress bars")
+  argv = sys.argv[1:] if argv is None else list(argv)
+  args = p.parse_args(override_aliases(argv))
   if args.checkpoint is None and not args.baseline:
     p.error("give --checkpoint WORKDIR (or --baseline)")
   try:
@@ -244,19 +259,26 @@ def _parse_args(argv):
 
 
 def main(argv: list[str] | None = None) -> int:
+  """Console entry point (`streammos-real-table`); returns the exit status."""
   args = _parse_args(argv)
   from streammos_jax.config import apply_overrides
   from streammos_jax.errors import USER_ERRORS
   from streammos_jax.xla_options import enable_compilation_cache
   enable_compilation_cache()
   try:
+    if args.sample_root is None or args.mini_root is None:   # before the checkpoint loads
+      from streammos_jax.config import shared_data
+      if args.mini_root is None:
+        args.mini_root = shared_data("semantickitti-mini", "--mini-root")
+      if args.sample_root is None and args.sources != "mini":
+        args.sample_root = shared_data("semantickitti-sample", "--sample-root")
     variables, predictor, stage, step_dir = None, None, None, None
     if args.checkpoint is not None and not (args.baseline and args.config):
       from streammos_jax.checkpoint.loading import load_model
       config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage)
     else:
       from streammos_jax.config import load_config
-      config = load_config(args.config or os.path.join(REPO_ROOT, "configs", "small.py"))
+      config = load_config(args.config or "small")
     apply_overrides(config, args.set)
     if args.baseline:
       from streammos_jax.evaluation.baseline import BaselinePredictor

@@ -5,6 +5,7 @@ import argparse
 import os
 import sys
 
+from streammos_jax.config import override_aliases
 from streammos_jax.experiments import variants as V
 
 TABLE_CHOICES = tuple(V.TABLES) + ("all", "memory_probe", "memory_swap", "memory")
@@ -21,14 +22,17 @@ def _int_list(text: str) -> list[int]:
     raise argparse.ArgumentTypeError(f"expected e.g. 1-16 or 1,2,4,-1, got {text!r}") from None
 
 
-def parse_args(argv):
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+  """The flags of argv (default sys.argv[1:]); `--config.KEY=VALUE` is read as `--set KEY=VALUE`."""
   ap = argparse.ArgumentParser(prog="python -m streammos_jax.experiments",
                                description="Train and evaluate the paper's ablation variants; memory probes.")
   ap.add_argument("--table", required=True, choices=TABLE_CHOICES)
-  ap.add_argument("--config", default="configs/small.py")
+  ap.add_argument("--config", default="small", metavar="NAME|FILE",
+                  help="config name or .py file (default: small)")
   ap.add_argument("--workdir", default="runs/experiments")
   ap.add_argument("--set", action="append", nargs="+", default=[], metavar="KEY=VALUE",
-                  help="config overrides for every variant (the variant's own overrides win)")
+                  help="config overrides for every variant (the variant's own overrides win; "
+                       "--config.KEY=VALUE works too)")
   ap.add_argument("--variants", default=None, help="comma-separated variant names (default: all)")
   ap.add_argument("--split", default=None, choices=("val", "test"),
                   help="default: val (test for memory_swap)")
@@ -52,11 +56,13 @@ def parse_args(argv):
                     help="the swap probe with every window's past frames hidden (the memory as the only motion cue)")
   swap.add_argument("--authors-golden", default=None,
                     help="the attention probe on the authors' weights and real input of this folder "
-                         "(../shared/reference/authors-parity) instead of a checkpoint")
-  return ap.parse_args(argv)
+                         "($STREAMMOS_SHARED/reference/authors-parity) instead of a checkpoint")
+  argv = sys.argv[1:] if argv is None else list(argv)
+  return ap.parse_args(override_aliases(argv))
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
+  """`python -m streammos_jax.experiments`; returns the exit status."""
   args = parse_args(argv)
   overrides = [s for group in args.set for s in group]
   from streammos_jax import config as config_lib, errors

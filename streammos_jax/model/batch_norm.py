@@ -15,8 +15,6 @@ from flax import linen as nn
 from flax.linen import module
 from flax.linen.normalization import _canonicalize_axes, _compute_stats, _normalize
 
-RUNNING_VARS = ("unbiased", "biased")
-
 
 class BatchNorm(nn.BatchNorm):
   """flax's BatchNorm; `unbiased_running_var` stores var * n / (n - 1) in the running average."""
@@ -53,6 +51,4 @@ class BatchNorm(nn.BatchNorm):
 
 def unbiased(running_var: str) -> bool:
   """`model.bn_running_var` ('unbiased': PyTorch's, the authors'; 'biased': flax's) as a flag."""
-  if running_var not in RUNNING_VARS:
-    raise ValueError(f"model.bn_running_var={running_var!r}; expected one of {RUNNING_VARS}")
-  return running_var == "unbiased"
+  return {"unbiased": True, "biased": False}[running_var]

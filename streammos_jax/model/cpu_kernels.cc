@@ -1,4 +1,4 @@
-// CPU kernels as XLA FFI handlers (issue 13): the weight gradient of NHWC convolutions.
+// CPU kernels as XLA FFI handlers: the weight gradient of NHWC convolutions.
 //
 // XLA:CPU computes a convolution's weight gradient at a quarter to a third of the forward's
 // GFLOP/s; this kernel does it as register-blocked outer products (one pass over the output

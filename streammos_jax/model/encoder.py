@@ -23,8 +23,6 @@ import jax.numpy as jnp
 from streammos_jax.model.blocks import ConvStage
 from streammos_jax.model.projections import gather_from_grid, scatter_to_grid
 
-VIEWS = ("series", "parallel", "bev", "rv")
-
 
 class MVELayer(nn.Module):
   """One multi-view encoder layer; BEV stride 2, RV stride 1."""
@@ -45,8 +43,6 @@ class MVELayer(nn.Module):
                bev_out_coords_BxPx2: jax.Array, rv_coords_BxPx2: jax.Array,
                valid_BxP: jax.Array, train: bool) -> Tuple[jax.Array, jax.Array]:
     """-> (BEV output [B, H/2, W/2, C'], RV point feature [B, P, width])."""
-    if self.views not in VIEWS:
-      raise ValueError(f"model.views={self.views!r}; expected one of {VIEWS}")
     b, h, w, _ = bev_in_BxHxWxC.shape
     ho, wo = (h + 1) // 2, (w + 1) // 2
     rh, rw = self.rv_hw

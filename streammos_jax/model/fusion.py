@@ -19,8 +19,6 @@ import jax.numpy as jnp
 
 from streammos_jax.model.deform_attn import DeformLayer, FFN, pixel_centres
 
-FUSIONS = ("none", "add", "concat", "cross_attn", "deform")
-
 
 class CrossAttnLayer(nn.Module):
   """Post-LN layer with global cross-attention from memory queries to F_t tokens."""
@@ -61,6 +59,4 @@ class TemporalFusion(nn.Module):
       kv = feat_BxHxWxC.reshape(b, h * w, c)
       for i in range(self.layers):
         q = CrossAttnLayer(self.heads, self.ffn, name=f"layer{i}")(q, kv)
-    else:
-      raise ValueError(f"model.fusion={self.mode!r}; expected one of {FUSIONS}")
     return q.reshape(b, h, w, c)

@@ -2,7 +2,7 @@
 
 Continuous grid coordinates. A grid of H x W cells is addressed by continuous (row, col)
 coordinates in cell units: cell (i, j) covers [i, i+1) x [j, j+1). Two switches (config
-`model.cell_rounding`, `model.grid_align_corners`; README "Deviations") choose between the
+`model.cell_rounding`, `model.grid_align_corners`; docs/DEVIATIONS.md) choose between the
 authors' conventions and ours:
 - the discrete cell of a point (P2B / P2R scatters): 'trunc' (authors: int(coord), truncation
   toward zero, so coordinates in (-1, 0) land in cell 0) or 'floor' (ours: they are dropped);
@@ -67,10 +67,6 @@ def rv_coords(xyz_Px3: jax.Array, sensor, h: int, w: int) -> jax.Array:
   return jnp.stack([row, col], axis=-1)
 
 
-ROUNDINGS = ("trunc", "floor")
-TIES = ("all", "split")
-
-
 def _max_and_hits(feats_PxC: jax.Array, seg_P: jax.Array, num_segments: int
                   ) -> tuple[jax.Array, jax.Array]:
   """Segment maxima [S, C] and the mask [P, C] of the points that hold them, from one scatter.
@@ -110,11 +106,8 @@ _segment_max_all_ties.defvjp(_all_ties_fwd, _all_ties_bwd)
 def segment_max(feats_PxC: jax.Array, seg_P: jax.Array, num_segments: int,
                 ties: str = "split") -> jax.Array:
   """jax.ops.segment_max with the tie gradient `ties` (module docstring); empty segments -inf."""
-  if ties == "split":
-    return jax.ops.segment_max(feats_PxC, seg_P, num_segments=num_segments)
-  if ties == "all":
-    return _segment_max_all_ties(feats_PxC, seg_P, num_segments)
-  raise ValueError(f"model.scatter_ties={ties!r}; expected one of {TIES}")
+  scatter = {"split": jax.ops.segment_max, "all": _segment_max_all_ties}[ties]
+  return scatter(feats_PxC, seg_P, num_segments=num_segments)
 
 
 def cell_index(coords_Px2: jax.Array, valid_P: jax.Array, h: int, w: int,
@@ -123,12 +116,7 @@ def cell_index(coords_Px2: jax.Array, valid_P: jax.Array, h: int, w: int,
 
   rounding 'floor' (ours) or 'trunc' (authors: truncation toward zero, as int64(coord)).
   """
-  if rounding == "floor":
-    ij = jnp.floor(coords_Px2).astype(jnp.int32)
-  elif rounding == "trunc":
-    ij = jnp.trunc(coords_Px2).astype(jnp.int32)
-  else:
-    raise ValueError(f"model.cell_rounding={rounding!r}; expected one of {ROUNDINGS}")
+  ij = {"floor": jnp.floor, "trunc": jnp.trunc}[rounding](coords_Px2).astype(jnp.int32)
   inside = (ij[..., 0] >= 0) & (ij[..., 0] < h) & (ij[..., 1] >= 0) & (ij[..., 1] < w)
   ok = inside & valid_P
   return jnp.where(ok, ij[..., 0] * w + ij[..., 1], -1)

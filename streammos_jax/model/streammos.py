@@ -48,10 +48,6 @@ DROPOUT_KEYS = {"motion_head": ("keep_motion_in_BxPxC", "keep_motion_mid_BxPxC")
                 "movable_head": ("keep_movable_in_BxPxC", "keep_movable_mid_BxPxC")}
 
 
-def _get(cfg, key: str, default):
-  return cfg[key] if key in cfg else default
-
-
 class StreamMOS(nn.Module):
   """StreamMOS-V(I) network; one call = one streamed window."""
   model: Any   # config.model
@@ -73,7 +69,7 @@ class StreamMOS(nn.Module):
     b, nf, p, _ = feats_BxFxPx7.shape
     w1, w2, w3 = m.widths
     sm = s // 8
-    tr = train and not _get(m, "freeze_stage1", False)   # train flag of the stage-1 modules
+    tr = train and not m.freeze_stage1   # train flag of the stage-1 modules
 
     emb = self.param("memory_embedding", nn.initializers.normal(1.0), (sm * sm, w3))
     if memory_BxHWxC is None:
@@ -111,7 +107,7 @@ class StreamMOS(nn.Module):
                           name="mve2")(x0, bev0 * 0.5, bev0 * 0.25, rv2, valid, tr)
     f_t = ConvStage(w3, 2, 4, None, bn_unbiased=ub, name="layer3")(x1, tr)
 
-    h_t = TemporalFusion(m.fusion, _get(m, "fusion_layers", 2), m.heads, m.sample_points,
+    h_t = TemporalFusion(m.fusion, m.fusion_layers, m.heads, m.sample_points,
                          m.ffn, name="fusion")(f_t, memory_BxHWxC)
     new_memory = h_t.reshape(b, -1, h_t.shape[-1])
 
@@ -125,7 +121,7 @@ class StreamMOS(nn.Module):
       d = nn.leaky_relu(batch_norm(tr, name=f"decoder{i}_bn", unbiased=ub)(d), 0.01)
     aux_heads = [nn.Dense(3, name="aux_x0")(x0), nn.Dense(3, name="aux_x1")(x1_up),
                  nn.Dense(3, name="aux_mem")(h_up)]
-    if _get(m, "aux_mem_next", False):
+    if m.aux_mem_next:
       # Ours (memory research): frame t's BEV labels from the memory H_{t-1} alone, so that the
       # fused memory must carry where the movers are into the next frame.
       mem_in = memory_BxHWxC.reshape(b, sm, sm, w3)
@@ -152,17 +148,17 @@ class StreamMOS(nn.Module):
 
 
 def conventions(model_cfg) -> Dict[str, Any]:
-  """The network's convention switches (README "Deviations"); defaults are the authors'.
+  """The network's convention switches (docs/DEVIATIONS.md); the paper config's are the authors'.
 
   `model.grid_align_corners` (B2P / R2P sampling), `model.cell_rounding` ('trunc' | 'floor',
   P2B / P2R cell index), `model.acb_final_relu` (ACB ends with ReLU(out + x)),
   `model.bn_running_var` ('unbiased' | 'biased'), `model.scatter_ties` ('all' | 'split').
   """
-  return {"align_corners": bool(_get(model_cfg, "grid_align_corners", True)),
-          "rounding": str(_get(model_cfg, "cell_rounding", "trunc")),
-          "acb_final_relu": bool(_get(model_cfg, "acb_final_relu", True)),
-          "bn_unbiased": unbiased(str(_get(model_cfg, "bn_running_var", "unbiased"))),
-          "scatter_ties": str(_get(model_cfg, "scatter_ties", "all"))}
+  return {"align_corners": bool(model_cfg.grid_align_corners),
+          "rounding": str(model_cfg.cell_rounding),
+          "acb_final_relu": bool(model_cfg.acb_final_relu),
+          "bn_unbiased": unbiased(str(model_cfg.bn_running_var)),
+          "scatter_ties": str(model_cfg.scatter_ties)}
 
 
 def build_model(config) -> StreamMOS:

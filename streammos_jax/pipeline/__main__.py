@@ -23,39 +23,42 @@ import json
 import os
 import sys
 
+from streammos_jax.config import override_aliases
 
-def parse_args(argv=None) -> argparse.Namespace:
+
+EPILOG = """examples:
+  streammos-pipeline SCANS --checkpoint ckpt/ --out OUT --write-static --rerun run.rrd
+  streammos-pipeline RECORDING.bag --topic /points --checkpoint ckpt/ --out OUT --write-bag OUT.bag
+Writes OUT/predictions/<scan>.label (0 unknown, 9 static, 251 moving) and OUT/summary.json."""
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+  """The flags of argv (default sys.argv[1:]); `--config.KEY=VALUE` is read as `--set KEY=VALUE`."""
   prog = "streammos-pipeline" if os.path.basename(sys.argv[0]).startswith("streammos-pipeline") \
       else "python -m streammos_jax.pipeline"
-  p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0],
-                              epilog="\n".join(__doc__.splitlines()[1:]),
+  p = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0], epilog=EPILOG,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("scans", metavar="SCANS|RECORDING",
-                 help="folder of .bin / .pcd / .ply scans, a SemanticKITTI sequence, or a ROS bag "
-                      "(.bag, ROS 2 folder, .db3, .mcap)")
-  p.add_argument("--topic", default=None, help="a bag's sensor_msgs/PointCloud2 topic, e.g. /points")
+                 help="folder of .bin/.pcd/.ply scans, a SemanticKITTI sequence, a ROS 1/2 bag")
+  p.add_argument("--topic", default=None, help="a bag's PointCloud2 topic (without: the topics are listed)")
   p.add_argument("--poses-topic", default=None, metavar="TOPIC",
-                 help="a bag's nav_msgs/Odometry or tf topic to take the poses from "
-                      "(default: KISS-ICP)")
-  p.add_argument("--write-bag", default=None, metavar="OUT.bag|OUT_DIR",
-                 help="write the labelled clouds as PointCloud2 with a 'label' field: OUT.bag is ROS 1, "
-                      "another path a ROS 2 bag folder (MCAP when the input is, else sqlite3)")
-  p.add_argument("--checkpoint", default="ckpt", help="workdir written by train.py (default: ckpt)")
-  p.add_argument("--out", required=True, help="output folder")
-  p.add_argument("--config", default=None, help="config file to use instead of the checkpoint's own")
+                 help="a bag's nav_msgs/Odometry or tf topic for the poses (default: KISS-ICP)")
+  p.add_argument("--write-bag", default=None, metavar="PATH",
+                 help="labelled PointCloud2 out: PATH.bag ROS 1, else a ROS 2 bag folder")
+  p.add_argument("--checkpoint", default="ckpt", metavar="DIR", help="workdir written by train.py (default: ckpt)")
+  p.add_argument("--out", required=True, metavar="OUT", help="output folder")
+  p.add_argument("--config", default=None, metavar="NAME|FILE",
+                 help="config name or .py file instead of the checkpoint's own")
   p.add_argument("--stage", type=int, default=None, choices=(1, 2), help="default: the newest stage")
-  p.add_argument("--poses", default="auto", choices=("auto", "file", "kiss-icp"),
-                 help="auto: SCANS/poses.txt or --poses-topic when given, else KISS-ICP; file: require "
-                      "them; kiss-icp: always estimate "
-                      "(and report the ATE against poses.txt when there is one)")
+  p.add_argument("--poses", default="auto", choices=("auto", "file", "kiss-icp"), metavar="MODE",
+                 help="auto (default): SCANS/poses.txt or --poses-topic, else KISS-ICP; file: require "
+                      "them; kiss-icp: always estimate (and its ATE vs poses.txt)")
   p.add_argument("--odometry-max-range", type=float, default=100.0, metavar="M",
-                 help="KISS-ICP max range in m (its voxel size is 1/100 of it; default 100)")
+                 help="KISS-ICP max range in m (voxel: 1/100 of it; default 100)")
   p.add_argument("--odometry-thin-ground", action="store_true",
-                 help="keep only every 30th ground point for KISS-ICP "
-                      "(for flat synthetic ground, e.g. the simulator's)")
+                 help="every 30th ground point only, for KISS-ICP on flat synthetic ground")
   p.add_argument("--write-static", action="store_true", help="write static-only scans to OUT/static/")
-  p.add_argument("--rerun", default=None, metavar="FILE.rrd",
-                 help="write a Rerun recording (open: rerun FILE.rrd)")
+  p.add_argument("--rerun", default=None, metavar="FILE.rrd", help="write a Rerun recording (rerun FILE.rrd)")
   p.add_argument("--variant", default=None, choices=("raw", "V", "VI"),
                  help="labels to write (default: VI with a stage-2 checkpoint, else V)")
   p.add_argument("--tta", action="store_true", default=None,
@@ -63,10 +66,11 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                  help="override a config value, e.g. --set eval.vote_frames=4 (repeatable)")
   p.add_argument("--no-progress", action="store_true", help="no progress bars")
-  return p.parse_args(argv)
+  argv = sys.argv[1:] if argv is None else list(argv)
+  return p.parse_args(override_aliases(argv))
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
   """Console entry point (`streammos-pipeline`); returns the exit status."""
   args = parse_args(argv)
   from streammos_jax import config as config_lib, errors

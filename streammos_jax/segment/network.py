@@ -22,13 +22,11 @@ import numpy as np
 
 from streammos_jax.data.features import point_coords, point_features
 from streammos_jax.data.window import ScanHistory, eval_window, scan_frame
-from streammos_jax.errors import ConfigError
+from streammos_jax.config import validate
 from streammos_jax.model import streammos as model
 from streammos_jax.xla_options import compiler_options
 
 FLIPS = ((1.0, 1.0), (-1.0, 1.0), (1.0, -1.0), (-1.0, -1.0))
-RESETS = ("never", "sequence")
-RAW_LABELS = ("argmax3", "static_moving")
 
 
 @dataclasses.dataclass
@@ -95,14 +93,6 @@ def point_labels(probs_PxK: np.ndarray, raw_label: str) -> np.ndarray:
   return (1 + probs_PxK[:, 1:].argmax(-1)).astype(np.int32)   # class 0 never predicted
 
 
-def check_eval_switches(config) -> None:
-  """ConfigError for a bad `eval.feature_memory_reset` or `eval.raw_label`."""
-  if config.eval.feature_memory_reset not in RESETS:
-    raise ConfigError(f"eval.feature_memory_reset={config.eval.feature_memory_reset!r}; expected one of {RESETS}")
-  if config.eval.raw_label not in RAW_LABELS:
-    raise ConfigError(f"eval.raw_label={config.eval.raw_label!r}; expected one of {RAW_LABELS}")
-
-
 @dataclasses.dataclass
 class _Prepared:
   batch: dict
@@ -115,8 +105,7 @@ class NetworkPredictor:
   """The trained network on one scan at a time (module docstring)."""
 
   def __init__(self, config, variables, tta: bool, step_fn=None):
-    check_eval_switches(config)
-    self.config = config
+    self.config = validate(config, "the network predictor's config")
     self.head2 = bool(config.model.head2)
     self.tta = bool(tta)
     self.variables = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}

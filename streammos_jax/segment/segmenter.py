@@ -23,7 +23,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from streammos_jax.checkpoint.loading import load_model
-from streammos_jax.config import apply_overrides
+from streammos_jax.config import apply_overrides, validate
 from streammos_jax.data.frames import Frame
 from streammos_jax.data.loader import DONE, EMPTY, Prefetch
 from streammos_jax.errors import ConfigError
@@ -32,8 +32,6 @@ from streammos_jax.voting import long_term as voting
 
 VARIANTS = ("raw", "V", "VI")
 EXTRA_VARIANTS = ("I",)   # instance voting on the raw labels without VBV (the ablation's row)
-IBV_COUNTS = ("raw", "voted")
-VOTE_STORES = ("raw", "refined")
 
 
 @dataclasses.dataclass
@@ -52,11 +50,7 @@ class Segmenter:
     """`predictor` replaces the network (e.g. evaluation.baseline's non-learned one); `tta` None
     follows `eval.tta`; `variants` picks outputs among raw, V, VI (head 2) and I (default: all the
     predictor allows but I)."""
-    e = config.eval
-    if e.ibv_counts not in IBV_COUNTS:
-      raise ConfigError(f"eval.ibv_counts={e.ibv_counts!r}; expected one of {IBV_COUNTS}")
-    if e.vote_stores not in VOTE_STORES:
-      raise ConfigError(f"eval.vote_stores={e.vote_stores!r}; expected one of {VOTE_STORES}")
+    e = validate(config, "Segmenter's config").eval
     self.config = config
     if predictor is None:
       if variables is None:

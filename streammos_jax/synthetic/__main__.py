@@ -1,4 +1,4 @@
-"""CLI: python -m streammos_jax.synthetic --out data/synthetic --preset small [--seed 0].
+"""CLI: streammos-simulate (python -m streammos_jax.synthetic) --out data/synthetic --preset small [--seed 0].
 
 Presets (simulate.DATASETS): small (configs/small.py), small_memory (small's sensor and
 sequences with the "memory" movers: slow, stop-and-go and briefly occluded; write it to
@@ -7,13 +7,17 @@ data/synthetic_memory), hdl64, livox, kitti.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from streammos_jax.synthetic import simulate
 
 
 def main(argv: list[str] | None = None) -> int:
-  ap = argparse.ArgumentParser(prog="python -m streammos_jax.synthetic",
+  """Console entry point (`streammos-simulate`); returns the exit status."""
+  prog = "streammos-simulate" if os.path.basename(sys.argv[0]).startswith("streammos-simulate") \
+      else "python -m streammos_jax.synthetic"
+  ap = argparse.ArgumentParser(prog=prog,
                                description="Write simulated LiDAR sequences in SemanticKITTI layout.")
   ap.add_argument("--out", default="data/synthetic", help="output root (gets sequences/XX/...)")
   ap.add_argument("--preset", default="small", choices=simulate.PRESETS,

@@ -246,7 +246,7 @@ def ensure_generated(config) -> None:
     name = os.path.basename(os.path.normpath(root))
     if not (name.startswith("synthetic") or root.endswith("synthetic")):
       raise kitti_io.DataError(f"{root}: no sequences/ folder (give the SemanticKITTI root: "
-                               f"--config.data.root for train.py, --data-root for evaluate.py)")
+                               f"--set data.root=DIR for train.py, --data-root for evaluate.py)")
     want = ROOT_PRESETS.get(name)
     if want and config.data.synthetic_preset != want:
       raise kitti_io.DataError(f"{root}: this folder holds the simulator's '{want}' preset, but "

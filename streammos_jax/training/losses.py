@@ -146,30 +146,19 @@ def bev_target(labels_P: Array, cell_P: Array, num_cells: int) -> Array:
   return target.at[cell_P].max(labels_P.astype(jnp.int32), mode="drop")
 
 
-def _cfg(cfg: Any, key: str, default: Any) -> Any:
-  try:
-    return cfg[key] if key in cfg else default
-  except TypeError:
-    return getattr(cfg, key, default)
-
-
 def point_loss_parts(logits_PxC: Array, labels_P: Array, valid_P: Array, cfg_train: Any,
                      class_weights_C: Array | None = None) -> dict[str, Array]:
   """{'ce', 'lovasz', 'total'} with total = ce + cfg.lovasz_weight x lovasz (see `point_loss`)."""
-  kind = _cfg(cfg_train, "loss", "ohem")
+  kind = cfg_train.loss
   if kind == "ohem":
-    ce = ohem_ce(logits_PxC, labels_P, valid_P, top=_cfg(cfg_train, "ohem_top", 0.2),
-                 weight=_cfg(cfg_train, "ohem_weight", 4.0), ignore=IGNORE_LABEL)
-  elif kind == "weighted_ce":
-    if class_weights_C is None:
-      class_weights_C = _cfg(cfg_train, "class_weights", None)
+    ce = ohem_ce(logits_PxC, labels_P, valid_P, top=cfg_train.ohem_top,
+                 weight=cfg_train.ohem_weight, ignore=IGNORE_LABEL)
+  else:   # "weighted_ce", the schema's other choice
     if class_weights_C is None:
       freq_C = label_frequency(labels_P, valid_P, logits_PxC.shape[-1])
       class_weights_C = jax.lax.stop_gradient(class_weights_from_frequency(freq_C))
     ce = weighted_ce(logits_PxC, labels_P, valid_P, class_weights_C)
-  else:
-    raise ValueError(f"train.loss must be 'ohem' or 'weighted_ce', got {kind!r}")
-  lw = _cfg(cfg_train, "lovasz_weight", 3.0)
+  lw = cfg_train.lovasz_weight
   if lw:
     probs_PxC = jax.nn.softmax(logits_PxC.astype(jnp.float32), axis=-1)
     lov = lovasz_softmax(probs_PxC, labels_P, valid_P, ignore=IGNORE_LABEL, classes="present")
@@ -230,7 +219,7 @@ def stage1_loss(outputs: Mapping[str, Array], batch: Mapping[str, Array],
     parts[f"aux_{name}_ce"], parts[f"aux_{name}_lovasz"] = aux_i["ce"], aux_i["lovasz"]
     aux_total = aux_total + li
   parts["aux"] = aux_total
-  loss = pt["total"] + _cfg(cfg_train, "aux_weight", 1.0 / 3.0) * aux_total
+  loss = pt["total"] + cfg_train.aux_weight * aux_total
   return loss, parts
 
 

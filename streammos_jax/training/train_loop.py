@@ -11,7 +11,7 @@ import numpy as np
 from tqdm import tqdm
 
 from streammos_jax.checkpoint import store as ckpt_lib
-from streammos_jax.config import check_complete, stage_config
+from streammos_jax.config import resolve_folders, stage_config, validate
 from streammos_jax.data.frames import kitti_frames
 from streammos_jax.data.label_maps import movable_lut
 from streammos_jax.data.loader import TrainLoader
@@ -73,8 +73,8 @@ def validation_iou(config, params, batch_stats, frames) -> dict[str, float]:
 
 def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
   """Trains one stage into `workdir`, resuming from its latest checkpoint when one exists."""
-  check_complete(config, "the training config")
-  config = stage_config(config, stage)
+  validate(config, "the training config")
+  config = resolve_folders(stage_config(config, stage))
   ensure_generated(config)
   ckpt_lib.write_config(workdir, config, stage)
   data = open_training_data(config, stage)

@@ -17,7 +17,6 @@ BATCH_KEYS = ("feats_BxTxFxPx7", "valid_BxTxFxP", "mos_BxTxP", "movable_BxTxP")
 # host-computed grid coordinates (data.features), and given dropout keep-masks (model.streammos)
 OPTIONAL_BATCH_KEYS = ("coords_BxTxFxPx4",) + tuple(
     k.replace("_BxP", "_BxTxP") for pair in model.DROPOUT_KEYS.values() for k in pair)
-WINDOW_ORDERS = ("newest_first", "oldest_first")
 
 
 def create_state(config, stage: int, schedule: Callable, rng: jax.Array) -> tuple[TrainState, optax.GradientTransformation]:
@@ -63,10 +62,9 @@ def _frozen_merge(params, mask):
 def network_order(batch: dict, config) -> dict:
   """The batch's windows (oldest first on axis 1) in the order the network streams them:
   `data.window_order` 'newest_first' (authors: the memory flows backwards in time) reverses them."""
-  order = config.data.window_order
-  if order not in WINDOW_ORDERS:
-    raise ValueError(f"data.window_order={order!r}; expected one of {WINDOW_ORDERS}")
-  return {k: v[:, ::-1] for k, v in batch.items()} if order == "newest_first" else batch
+  if config.data.window_order == "newest_first":
+    return {k: v[:, ::-1] for k, v in batch.items()}
+  return batch
 
 
 def hide_past_frames(batch: dict, p: float, rng: jax.Array) -> dict:
