@@ -2,12 +2,12 @@
 
     python benchmarks/bench_loader.py                       # fake sequences in a temp dir
     python benchmarks/bench_loader.py --data-root data/synthetic --batches 10
-    python benchmarks/bench_loader.py --configs kitti_real      # real scans of ../shared and data/synthetic
+    STREAMMOS_SHARED=../shared python benchmarks/bench_loader.py --configs kitti_real   # real scans and data/synthetic
 
 Without --data-root, writes random SemanticKITTI-layout sequences (points_per_scan points per
 scan: 30k for small, 125k like an HDL-64E scan for the paper config, with a few car instances so
 copy-paste has a bank) and trains on those. `kitti_real` reads what configs/kitti_real.py trains
-on (../shared/data/semantickitti-train and the simulator's data/synthetic) and gives one row for
+on ($STREAMMOS_SHARED/data/semantickitti-train and the simulator's data/synthetic) and gives one row for
 its real runs and one for its simulated runs.
 """
 from __future__ import annotations
@@ -87,8 +87,9 @@ def main() -> None:
   rows = []
   for name in args.configs.split(","):
     if name == "kitti_real":
+      from streammos_jax.config import resolve_folders
       from streammos_jax.data.training_data import open_training_data
-      cfg = kitti_real.get_config()
+      cfg = resolve_folders(kitti_real.get_config())   # $STREAMMOS_SHARED/data/semantickitti-train
       mixed = open_training_data(cfg, stage=1).train
       for part, ds in (("real", mixed.primary), ("simulated", mixed.mix)):
         rows.append(bench(f"kitti_real, {part} runs", cfg, "", [], args.batches, args.workers,

@@ -314,6 +314,7 @@ def test_write_bag_holds_the_clouds_with_their_labels(bag_runs):
     assert pointcloud2.stamp_ns(msg) == T0_NS + k * DT_NS
 
 
+@pytest.mark.slow
 def test_bag_without_poses_uses_kiss_icp(stage1_workdir, tiny_root, tmp_path, capsys):
   scans, _, _ = _scans_and_poses(tiny_root, "tiny", 6)
   path = recording_bag(str(tmp_path / "r.bag"), scans, None, "ouster")

@@ -196,6 +196,7 @@ def test_no_compiler_means_xla_gradients(tmp_path):
   assert "CPU kernels unavailable" in msg and "no C++ compiler" in msg
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", [(2, 16, 12, 24, 8, 3, 3, 2, ((1, 1), (1, 1))),
                                   (2, 17, 23, 5, 7, 3, 3, 2, ((1, 1), (1, 1))),
                                   (1, 17, 22, 4, 6, 5, 3, 3, ((2, 2), (1, 1))),

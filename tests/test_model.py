@@ -98,6 +98,7 @@ def test_outputs_contract(setup):
   assert np.isfinite(np.asarray(out["motion_BxPx3"])).all()
 
 
+@pytest.mark.slow
 def test_scan_equals_steps(setup):
   v, windows = setup
   params, bs0 = v["params"], v["batch_stats"]

@@ -66,7 +66,8 @@ def _run(golden, model, case: str, sim_root=None, out_dir=None):
   return labels
 
 
-@pytest.mark.parametrize("case", list(rec.SIM_CASES))
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c == "sim_tta" else c
+                                  for c in rec.SIM_CASES])   # TTA: 4x the work, full suite only
 def test_simulated_labels(golden, model, sim_root, case):
   got = _run(golden, model, case, sim_root)
   for k, labels in enumerate(got):
