@@ -36,18 +36,21 @@ def pytest_configure(config):
 # module fixtures are built once; the files that hold a paper-size network (several GB each) share
 # one worker, so that two of them never run at once on this 24 GB machine.
 PAPER_SIZE_FILES = ("test_authors_parity.py", "test_authors_training_parity.py", "test_real_training.py",
-                    "test_convert_torch.py")
-# The files that read the tiny trained checkpoints (the session fixtures stage1_workdir and
-# two_stage_workdir below) share a worker too, so that the tiny training runs once, not per worker.
+                    "test_real_table.py", "test_convert_torch.py")
+# In the fast tier (`-m "not slow"`) the files that read the tiny trained checkpoints (the session
+# fixtures stage1_workdir and two_stage_workdir below) share a worker too, so that the tiny
+# training runs once, not on both workers (about 90 s); in the full suite their own heavy tests
+# spread better file by file (the full suite took 16:07 grouped so, on a clean clone).
 TINY_CHECKPOINT_FILES = ("test_evaluate.py", "test_pipeline.py", "test_segmenter.py", "test_bags.py",
                          "test_memory_research.py", "test_training.py", "test_real_table.py")
 
 
 def pytest_collection_modifyitems(config, items):
+  fast_tier = "not slow" in (config.getoption("markexpr") or "")
   for item in items:
     name = os.path.basename(str(item.fspath))
-    group = ("paper_size" if name in PAPER_SIZE_FILES else
-             "tiny_checkpoint" if name in TINY_CHECKPOINT_FILES else name)
+    group = ("tiny_checkpoint" if fast_tier and name in TINY_CHECKPOINT_FILES else
+             "paper_size" if name in PAPER_SIZE_FILES else name)
     item.add_marker(pytest.mark.xdist_group(group))
 
 

@@ -370,6 +370,12 @@ def _bad_bags(tmp_path, tiny_root) -> dict[str, tuple[list[str], str, str]]:
   short.data = short.data[:100]
   shortb = write_bag(str(tmp_path / "short.bag"), [("/points", T0_NS, short)])
   cases["data shorter than the cloud"] = ([shortb, "--topic", "/points"], shortb, "bytes of data")
+  zero = make_cloud(ts1, scans[0], 0, "velodyne", "lidar")
+  zero.fields = [F(name=f.name, offset=f.offset, datatype=f.datatype, count=0 if f.name == "intensity" else 1)
+                 for f in zero.fields]
+  zerob = write_bag(str(tmp_path / "zero.bag"), [("/points", T0_NS, zero)])
+  cases["PointField count 0"] = ([zerob, "--topic", "/points"], zerob,
+                                 "field 'intensity' has PointField count 0")
   db3 = tmp_path / "lone.db3"
   db3.write_bytes(b"")
   cases["db3 without metadata"] = ([str(db3), "--topic", "/points"], str(db3), "metadata.yaml")
@@ -386,3 +392,17 @@ def test_bad_bags_one_line_naming_the_file(tmp_path, tiny_root, capsys):
     lines = err.strip().splitlines()
     assert rc == 1 and len(lines) == 1, (name, err)
     assert lines[0].startswith(f"error: {named}:") and phrase in lines[0], (name, lines[0])
+
+
+def test_an_empty_cloud_mid_recording_gives_an_empty_label_file(stage1_workdir, tiny_root, tmp_path, capsys):
+  """Drivers publish empty clouds (at start-up, on a dropout): each gets an empty .label, the
+  scans around it their labels, and the run goes on."""
+  scans, poses, _ = _scans_and_poses(tiny_root, "tiny", 3)
+  scans[1] = scans[1][:0]
+  path = recording_bag(str(tmp_path / "gap.bag"), scans, poses, "velodyne")
+  rc, _, err = _run([path, "--topic", "/points", "--poses-topic", "/odom", "--checkpoint", stage1_workdir,
+                     "--out", str(tmp_path / "o")], capsys)
+  assert rc == 0, err
+  names = [f"1600000000.{k * 100000000:09d}.label" for k in range(3)]
+  sizes = [np.fromfile(tmp_path / "o" / "predictions" / n, np.uint32).size for n in names]
+  assert sizes == [len(p) for p in scans] and sizes[1] == 0

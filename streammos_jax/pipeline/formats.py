@@ -101,7 +101,8 @@ def fields_to_xyzi(rec: np.ndarray, path: str) -> tuple[np.ndarray, bool]:
     out[:, k] = rec[c]
   name = intensity_name(names)
   if name is not None:
-    out[:, 3] = scale_intensity(np.asarray(rec[name]).reshape(rec.shape[0], -1)[:, 0])
+    column = np.asarray(rec[name])
+    out[:, 3] = scale_intensity(column if column.ndim == 1 else column[:, 0])   # count > 1: the first
   return out, name is not None
 
 

@@ -30,7 +30,10 @@ def _dtype(msg, where: str) -> np.dtype:
     if f.datatype not in DATATYPES:
       raise DataError(f"{where}: field '{f.name}' has unknown PointField datatype {f.datatype}")
     base = np.dtype(order + DATATYPES[f.datatype])
-    count = max(int(f.count), 1)
+    count = int(f.count)
+    if count < 1:
+      raise DataError(f"{where}: field '{f.name}' has PointField count {count} (a field holds at "
+                      "least one value)")
     if f.offset + base.itemsize * count > msg.point_step:
       raise DataError(f"{where}: field '{f.name}' (offset {f.offset}) ends past the point step "
                       f"{msg.point_step}")
