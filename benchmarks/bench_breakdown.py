@@ -5,6 +5,7 @@
     python benchmarks/bench_breakdown.py --repeats 3 --profile-runs 2
     python benchmarks/bench_breakdown.py --only small --micro   # + the micro-benchmarks of docs/SPEED.md
     python benchmarks/bench_breakdown.py --cpu-library xla_default   # XLA:CPU's own library choice
+    python benchmarks/bench_breakdown.py --only kitti_real --stream [--checkpoint ckpt_real]   # real scale
 
 Per config (B = 1, head 2 on, one streamed frame):
 - network: the jitted eval step (evaluation.inference.make_eval_step, random init) on the window
@@ -26,6 +27,10 @@ Per config (B = 1, head 2 on, one streamed frame):
   (frames 6 and 7 already read for the previous window: one scan read).
 - voting: memory.get + voxel_vote + instance_vote with M = 8 memory frames (noisy-truth
   predictions as in bench_voting.py), min over repeats.
+`kitti_real` is the small network at real scale (a real KITTI scan of mini 07, cropped to +-32 m).
+`--stream` adds the Segmenter's per-scan phases on the real sample's 124k-point scans 1-9
+(`stream_breakdown`): reading, the host window, dispatch, the network, the outputs back to the host,
+voting, and the same scans through `seg(points, pose)` and `seg.stream(frames)`.
 """
 from __future__ import annotations
 
@@ -49,9 +54,12 @@ sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from configs import small, streammos_v  # noqa: E402
+from configs import kitti_real, small, streammos_v  # noqa: E402
 
-REAL = os.path.join(ROOT, "..", "shared", "data", "semantickitti-mini")
+SHARED = os.environ.get("STREAMMOS_SHARED") or os.path.join(ROOT, "..", "shared")
+REAL = os.path.join(SHARED, "data", "semantickitti-mini")
+SAMPLE = os.path.join(SHARED, "data", "semantickitti-sample")
+CONFIGS = {"small": small.get_config, "paper": streammos_v.get_config, "kitti_real": kitti_real.get_config}
 PARTS = ("point MLPs (encoder)", "scatter (P2B / P2R)", "gather (B2P / R2P)", "convolutions (MVE, layer 3)",
          "deformable attention", "decoder + heads", "other (coords, softmax, copies)")
 
@@ -209,7 +217,7 @@ def profile_parts(step, args, runs: int) -> tuple[dict, dict, float]:
 def _frames_source(cfg_name: str, tmp: str):
   """(root, seq, voting blobs) of the frames: simulator small, real KITTI 07 or simulator hdl64."""
   from streammos_jax.synthetic.simulate import generate
-  if cfg_name == "paper" and os.path.isdir(os.path.join(REAL, "sequences", "07")):
+  if cfg_name in ("paper", "kitti_real") and os.path.isdir(os.path.join(REAL, "sequences", "07")):
     return REAL, "07", 0, "real KITTI 07 (mini), frame 8"
   preset = "small" if cfg_name == "small" else "hdl64"
   root = os.path.join(tmp, preset)
@@ -232,7 +240,7 @@ def breakdown(cfg_name: str, repeats: int, profile_runs: int, tmp: str, cpu_libr
   from streammos_jax.voting import long_term as voting
   from streammos_jax.segment.network import flip_window as _flip_window, make_eval_step
   from streammos_jax.model import streammos as model
-  cfg = small.get_config() if cfg_name == "small" else streammos_v.get_config()
+  cfg = CONFIGS[cfg_name]()
   cfg.model.head2 = True
   cfg.cpu_library = cpu_library
   root, seq, blobs, what = _frames_source(cfg_name, tmp)
@@ -310,7 +318,11 @@ def report(r: dict) -> None:
 
 def main() -> None:
   ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  ap.add_argument("--only", choices=["small", "paper"], default=None)
+  ap.add_argument("--only", choices=sorted(CONFIGS), default=None,
+                  help="one config (default: small and paper; kitti_real: the small network at real scale)")
+  ap.add_argument("--stream", action="store_true",
+                  help="also the Segmenter's per-scan phases on the real sample (scans 1-9, 124k points)")
+  ap.add_argument("--checkpoint", default=None, help="--stream: a trained workdir (default: random init)")
   ap.add_argument("--repeats", type=int, default=2)
   ap.add_argument("--profile-runs", type=int, default=1)
   ap.add_argument("--cpu-library", default="eigen", help="config.cpu_library (xla_options.py)")
@@ -322,9 +334,11 @@ def main() -> None:
         f"{os.getloadavg()[0]:.1f}")
   tmp = tempfile.mkdtemp(prefix="bench_breakdown_data_")
   try:
-    for name in ("small", "paper"):
-      if a.only in (None, name):
+    for name in ("small", "paper", "kitti_real"):
+      if a.only == name or (a.only is None and name != "kitti_real"):
         report(breakdown(name, a.repeats, a.profile_runs, tmp, a.cpu_library))
+    if a.stream:
+      stream_report(stream_breakdown(a.only or "kitti_real", a.checkpoint, a.repeats, a.cpu_library))
     if a.micro:
       for i, n in enumerate((32768,) if a.only == "small" else (160000,) if a.only == "paper" else (32768, 160000)):
         micro(n, convs=i == 0)
@@ -332,6 +346,102 @@ def main() -> None:
     shutil.rmtree(tmp, ignore_errors=True)
   print(f"\nload average at the end {os.getloadavg()[0]:.1f}")
 
+
+
+# ----------------------------------------------------------------------------- the stream
+
+STREAM_PHASES = ("read the scan (.bin)", "host: window (history, crop, features, pad)",
+                 "dispatch (arguments to the device, launch)", "network (until the outputs are ready)",
+                 "outputs to the host, labels per point", "voting (get + VBV + IBV + push)")
+
+
+def stream_breakdown(cfg_name: str, checkpoint: str | None, repeats: int, cpu_library: str) -> dict:
+  """The Segmenter's work per scan over the real sample's scans 1-9 (scan 0 compiles), phase by
+  phase as `Segmenter.__call__` runs them, and the same scans through `seg(points, pose)` and
+  `seg.stream(frames)` (what is left over is Python overhead and, in the stream, the overlap of
+  the next scan's host work and network with this scan's voting). Min over `repeats` per scan,
+  then the median over the scans."""
+  from streammos_jax.checkpoint.loading import load_model
+  from streammos_jax.data import kitti_io
+  from streammos_jax.data.frames import kitti_frames
+  from streammos_jax.model import streammos as model
+  from streammos_jax.segment import Segmenter
+  from streammos_jax.segment.network import num_compilations
+  seq = kitti_io.sequence_dir(SAMPLE, "00")
+  if checkpoint:
+    cfg, variables, _, _ = load_model(checkpoint)
+    what = f"checkpoint {checkpoint}"
+  else:
+    cfg = CONFIGS[cfg_name]()
+    cfg.model.head2 = True
+    what = f"config {cfg_name}, random init (voting time depends on the labels: use --checkpoint)"
+  cfg.cpu_library = cpu_library
+  poses = kitti_io.read_poses(seq)
+  scans = kitti_io.list_scans(seq)
+  if not checkpoint:
+    v = jax.jit(lambda r: model.init_variables(cfg, r, model.example_window(cfg)))(jax.random.PRNGKey(0))
+    variables = {"params": v["params"], "batch_stats": v.get("batch_stats", {})}
+  phases = collections.defaultdict(lambda: collections.defaultdict(lambda: float("inf")))
+  call_ms = collections.defaultdict(lambda: float("inf"))
+  stream_ms = float("inf")
+  compile_s, points, pads = 0.0, [], set()
+  seg = None
+  for rep in range(repeats):
+    seg = Segmenter(cfg, variables, tta=False)
+    for i in scans:
+      t0 = time.perf_counter()
+      pts = kitti_io.read_scan(kitti_io.scan_path(seq, i))
+      t1 = time.perf_counter()
+      prep = seg._prepare(pts, poses[i])
+      t2 = time.perf_counter()
+      handle = seg.predictor.dispatch(prep[0])
+      t3 = time.perf_counter()
+      jax.block_until_ready(handle[1:3])
+      t4 = time.perf_counter()
+      _, xyz, pose, new = prep
+      if new:
+        seg._votes.reset()
+      pred = seg.predictor.collect(handle)
+      t5 = time.perf_counter()
+      pads.add(pred.pad_points)
+      seg._vote(xyz, pose, pred)
+      t6 = time.perf_counter()
+      if i == scans[0]:
+        compile_s = max(compile_s, t4 - t2) if rep == 0 else compile_s
+        continue
+      points.append(len(pts))
+      for name, dt in zip(STREAM_PHASES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5)):
+        phases[i][name] = min(phases[i][name], 1e3 * dt)
+    compiles = num_compilations(seg.predictor.step_fn)
+    online = Segmenter(cfg, variables, tta=False, step_fn=seg.predictor.step_fn)
+    for i in scans:   # the online path a driver calls, one scan at a time (reads included)
+      t0 = time.perf_counter()
+      online(kitti_io.read_scan(kitti_io.scan_path(seq, i)), poses[i])
+      if i != scans[0]:
+        call_ms[i] = min(call_ms[i], 1e3 * (time.perf_counter() - t0))
+    streamed = Segmenter(cfg, variables, tta=False, step_fn=seg.predictor.step_fn)
+    t0 = time.perf_counter()
+    n = sum(1 for _ in streamed.stream(kitti_frames(SAMPLE, ["00"])))
+    stream_ms = min(stream_ms, 1e3 * (time.perf_counter() - t0) / n)
+  med = {name: float(np.median([phases[i][name] for i in scans[1:]])) for name in STREAM_PHASES}
+  return {"what": what, "config": cfg.name, "points": int(np.median(points)), "phases": med,
+          "sum_ms": float(np.median([sum(phases[i].values()) for i in scans[1:]])),
+          "call_ms": float(np.median([call_ms[i] for i in scans[1:]])), "stream_ms": stream_ms,
+          "compile_s": compile_s, "compiles": compiles, "pad": sorted(pads)}
+
+
+def stream_report(r: dict) -> None:
+  total = r["sum_ms"]
+  print(f"\nstream: the real sample 00, scans 1-9 (median {r['points']} points, padded to "
+        f"{', '.join(map(str, r['pad']))}); {r['what']}; first scan {r['compile_s']:.1f} s (compile or cache "
+        f"load), {r['compiles']} compilation(s) of the step")
+  print(f"| {'phase (median over scans 1-9)':46s} | {'ms':>7s} | {'%':>6s} |")
+  print(f"|{'-' * 48}|{'-' * 9}|{'-' * 8}|")
+  for name, ms in r["phases"].items():
+    print(f"| {name:46s} | {ms:7.1f} | {100 * ms / total:5.1f}% |")
+  print(f"| {'sum of the phases':46s} | {total:7.1f} | {100.0:5.1f}% |")
+  print(f"| {'seg(points, pose) with the read (online call)':46s} | {r['call_ms']:7.1f} | {'':>6s} |")
+  print(f"| {'seg.stream(frames), per scan (with overlap)':46s} | {r['stream_ms']:7.1f} | {'':>6s} |")
 
 
 # ----------------------------------------------------------------------------- micro-benchmarks

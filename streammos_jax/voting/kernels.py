@@ -49,7 +49,7 @@ def _fma(typingctx, a, b, c):
 def transform(R_3x3, t_3, X_3xN, out_3xN) -> None:
   """out = R @ X + t (X float32 or float64, taken as float64), each entry computed as OpenBLAS's
   dgemm kernel does it on this machine, fma(r2, x2, fma(r1, x1, r0 * x0)), then + t, then
-  stored (rounded once more when `out` is float32). voting.py checks the match before use."""
+  stored (rounded once more when `out` is float32). voting/long_term.py checks the match before use."""
   for i in range(X_3xN.shape[1]):
     x0, x1, x2 = np.float64(X_3xN[0, i]), np.float64(X_3xN[1, i]), np.float64(X_3xN[2, i])
     for d in range(3):
