@@ -138,3 +138,34 @@ def test_online_example_is_the_readme_script_and_runs(stage1_workdir, tiny_root)
   assert r.returncode == 0, r.stderr
   lines = r.stdout.strip().splitlines()
   assert len(lines) == 5 and all("network" in x and "total" in x for x in lines)
+
+
+@pytest.mark.slow
+def test_empty_nan_and_huge_scans_get_one_label_per_point_without_recompiling(seg_parts):
+  """A driver's empty scan, a scan of no returns (NaN) and a scan far past every bucket (1M points)
+  each get one label per input point; the step compiles once per bucket, not once per scan."""
+  from streammos_jax.segment.network import num_compilations
+  config, variables = seg_parts
+  seg = Segmenter(config, variables)
+  rng = np.random.default_rng(0)
+
+  def scan(n):
+    pts = np.zeros((n, 4), np.float32)
+    pts[:, :2], pts[:, 2], pts[:, 3] = rng.uniform(-20, 20, (n, 2)), rng.uniform(-2, 1, n), 0.5
+    return pts
+
+  big = 1_000_000
+  stream = [scan(3000), scan(0), np.full((500, 4), np.nan, np.float32), scan(big), scan(big), scan(0),
+            scan(3000)]
+  compiles, outs = [], []
+  for k, pts in enumerate(stream):
+    pose = np.eye(4)
+    pose[0, 3] = 0.1 * k
+    out = seg(pts, pose)
+    assert {v: o.shape for v, o in out.items()} == {v: (len(pts),) for v in ("raw", "V", "VI")}
+    assert all(o.dtype == np.uint8 for o in out.values())
+    compiles.append(num_compilations(seg.predictor.step_fn))
+    outs.append(out)
+  assert all((o == 0).all() for o in outs[2].values())   # no return: unknown
+  assert (outs[3]["raw"] > 0).mean() > 0.5                 # the huge scan is labelled, not dropped
+  assert compiles == [1, 1, 1, 2, 2, 2, 2], compiles       # one more bucket, once
