@@ -74,18 +74,6 @@ def _import_config(path: str) -> ml_collections.ConfigDict:
                       ) from None
 
 
-def _keys(config, prefix: str = "", leaves: bool = False) -> set[str]:
-  """Dotted keys of a ConfigDict: every key, or (`leaves`) only those that hold values."""
-  out = set()
-  for k, v in config.items():
-    group = isinstance(v, ml_collections.ConfigDict)
-    if not (leaves and group):
-      out.add(prefix + k)
-    if group:
-      out |= _keys(v, prefix + k + ".", leaves)
-  return out
-
-
 def reference_config() -> ml_collections.ConfigDict:
   """configs/streammos_v.py: the paper's config, which holds every key."""
   return _import_config(config_path(REFERENCE))
@@ -93,15 +81,11 @@ def reference_config() -> ml_collections.ConfigDict:
 
 def missing_keys(config) -> list[str]:
   """Keys of the schema that `config` lacks."""
-  return sorted(set(schema.SCHEMA) - _keys(config))
+  return sorted(set(schema.SCHEMA) - set(schema.leaf_keys(config)))
 
 
 def validate(config, source: str) -> ml_collections.ConfigDict:
   """The config, checked against the schema: one-line ConfigError naming `source` otherwise."""
-  lost = missing_keys(config)
-  if lost:
-    raise ConfigError(f"{source}: lacks config key(s) {', '.join(lost)} (start from "
-                      f"configs/{REFERENCE}.py's get_config())")
   return schema.validate(config, source)
 
 

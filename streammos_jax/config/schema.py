@@ -52,7 +52,8 @@ class Bool(Kind):
   WORDS = {"true": True, "false": False, "1": True, "0": False, "yes": True, "no": False}
 
   def problem(self, value):
-    return None if isinstance(value, (bool,)) or type(value).__name__ == "bool_" else f"expected {self.text}"
+    ok = isinstance(value, bool) or type(value).__name__ == "bool_"   # numpy's bool too
+    return None if ok else f"expected {self.text}"
 
   def parse(self, text):
     return self.WORDS.get(text.strip().lower(), text)
@@ -260,8 +261,9 @@ def leaf_keys(config, prefix: str = "") -> dict[str, Any]:
 def problems(config) -> list[str]:
   """Every way `config` departs from the schema, a short phrase each."""
   leaves = leaf_keys(config)
-  out = [f"unknown key {k}" for k in sorted(set(leaves) - set(SCHEMA))]
-  out += [f"missing key {k}" for k in SCHEMA if k not in leaves]
+  lost = sorted(set(SCHEMA) - set(leaves))
+  out = [f"lacks config key(s) {', '.join(lost)} (start from configs/streammos_v.py's get_config())"] if lost else []
+  out += [f"unknown key {k}" for k in sorted(set(leaves) - set(SCHEMA))]
   for key, kind in SCHEMA.items():
     if key in leaves:
       p = kind.problem(leaves[key])
