@@ -178,7 +178,10 @@ def test_authors_frame_list_filters_training_runs(tiny_root, tiny_config, tmp_pa
 def test_authors_frame_list_file_is_read(tmp_path):
   from streammos_jax.config import reference_config, resolve_path
   from streammos_jax.data import frame_list
-  path = resolve_path(reference_config().data.frame_list_file, "data.frame_list_file")
+  try:
+    path = resolve_path(reference_config().data.frame_list_file, "data.frame_list_file")
+  except ValueError as e:   # ConfigError: STREAMMOS_SHARED (../shared) is absent
+    pytest.skip(str(e))
   if not os.path.isfile(path):
     pytest.skip(f"{path} absent (../shared)")
   frames = frame_list.read_frame_list(path)
