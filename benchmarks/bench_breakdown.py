@@ -323,6 +323,8 @@ def main() -> None:
   ap.add_argument("--stream", action="store_true",
                   help="also the Segmenter's per-scan phases on the real sample (scans 1-9, 124k points)")
   ap.add_argument("--checkpoint", default=None, help="--stream: a trained workdir (default: random init)")
+  ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                  help="--stream: config overrides, e.g. eval.input_voxel=0.2 (the realtime preset)")
   ap.add_argument("--repeats", type=int, default=2)
   ap.add_argument("--profile-runs", type=int, default=1)
   ap.add_argument("--cpu-library", default="eigen", help="config.cpu_library (xla_options.py)")
@@ -338,7 +340,7 @@ def main() -> None:
       if a.only == name or (a.only is None and name != "kitti_real"):
         report(breakdown(name, a.repeats, a.profile_runs, tmp, a.cpu_library))
     if a.stream:
-      stream_report(stream_breakdown(a.only or "kitti_real", a.checkpoint, a.repeats, a.cpu_library))
+      stream_report(stream_breakdown(a.only or "kitti_real", a.checkpoint, a.repeats, a.cpu_library, a.set))
     if a.micro:
       for i, n in enumerate((32768,) if a.only == "small" else (160000,) if a.only == "paper" else (32768, 160000)):
         micro(n, convs=i == 0)
@@ -355,7 +357,8 @@ STREAM_PHASES = ("read the scan (.bin)", "host: window (history, crop, features,
                  "outputs to the host, labels per point", "voting (get + VBV + IBV + push)")
 
 
-def stream_breakdown(cfg_name: str, checkpoint: str | None, repeats: int, cpu_library: str) -> dict:
+def stream_breakdown(cfg_name: str, checkpoint: str | None, repeats: int, cpu_library: str,
+                     overrides: list[str] = ()) -> dict:
   """The Segmenter's work per scan over the real sample's scans 1-9 (scan 0 compiles), phase by
   phase as `Segmenter.__call__` runs them, and the same scans through `seg(points, pose)` and
   `seg.stream(frames)` (what is left over is Python overhead and, in the stream, the overlap of
@@ -376,6 +379,10 @@ def stream_breakdown(cfg_name: str, checkpoint: str | None, repeats: int, cpu_li
     cfg.model.head2 = True
     what = f"config {cfg_name}, random init (voting time depends on the labels: use --checkpoint)"
   cfg.cpu_library = cpu_library
+  if overrides:
+    from streammos_jax.config import apply_overrides
+    apply_overrides(cfg, list(overrides))
+    what += f"; {', '.join(overrides)}"
   poses = kitti_io.read_poses(seq)
   scans = kitti_io.list_scans(seq)
   if not checkpoint:

@@ -137,4 +137,11 @@ def get_config() -> ml_collections.ConfigDict:
   c.eval.dbscan_min_samples = 5
   c.eval.min_cluster_points = 30
   c.eval.box_bottom_raise = 0.2
+  # Ours, an approximation for speed (off: 0). > 0: the network sees one point per voxel of this
+  # edge (m), the first of the scan's points in it; every point takes its voxel's network labels,
+  # and voting runs on all points as usual (segment/network.py; docs/SPEED.md, "Sensor rate").
+  c.eval.input_voxel = 0.0
+  # Ours, the other one (off: 1). k > 1: every k-th point of the scan in its own order into the
+  # network; a point takes the labels of the kept point at or before it (scans in sensor order).
+  c.eval.input_stride = 1
   return c

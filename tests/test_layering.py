@@ -10,7 +10,7 @@ from conftest import REPO_ROOT
 
 PKG = os.path.join(REPO_ROOT, "streammos_jax")
 # Bottom to top; a module may import its own layer or any below it.
-LAYERS = [("errors", "config", "xla_options"), ("data",), ("synthetic",), ("model",), ("voting",),
+LAYERS = [("errors", "config", "xla_options", "compiled"), ("data",), ("synthetic",), ("model",), ("voting",),
           ("checkpoint",), ("convert_torch",), ("segment",), ("evaluation",), ("training",), ("pipeline",),
           ("experiments",), ("cli",)]
 LEVEL = {name: i for i, names in enumerate(LAYERS) for name in names}

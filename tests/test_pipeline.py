@@ -181,6 +181,7 @@ def test_help_is_useful():
   r = run_cli(["-m", "streammos_jax.pipeline", "--help"], timeout=60)
   assert r.returncode == 0 and "--write-static" in r.stdout and "--rerun" in r.stdout and "KISS-ICP" in r.stdout
   assert "--topic" in r.stdout and "--poses-topic" in r.stdout and "--write-bag" in r.stdout
+  assert "--realtime" in r.stdout
 
 
 def test_bad_input_one_line_naming_the_file(tmp_path, tiny_root, capsys):

@@ -169,3 +169,66 @@ def test_empty_nan_and_huge_scans_get_one_label_per_point_without_recompiling(se
   assert all((o == 0).all() for o in outs[2].values())   # no return: unknown
   assert (outs[3]["raw"] > 0).mean() > 0.5                 # the huge scan is labelled, not dropped
   assert compiles == [1, 1, 1, 2, 2, 2, 2], compiles       # one more bucket, once
+
+
+def test_input_voxel_gives_every_point_its_voxels_network_labels(seg_parts, two_stage_workdir, tiny_root):
+  """eval.input_voxel (the sensor-rate approximation): the network sees one point per voxel, each
+  point gets the network labels of its voxel's kept point, and voting runs on every point."""
+  from streammos_jax.segment.network import voxel_thin
+  from streammos_jax.segment.segmenter import REALTIME
+  config, variables = seg_parts
+  frames = _frames(tiny_root, ["00"])[:3]
+  thin = config.copy_and_resolve_references()
+  thin.eval.input_voxel = 2.0
+  seg = Segmenter(thin, variables)
+  for f in frames:
+    pts = f.points_Nx4.copy()
+    pts[:3] = np.nan
+    out = seg(pts, f.pose_4x4)
+    keep, inverse = voxel_thin(pts, 2.0)
+    assert keep.size < 0.9 * (len(pts) - 3)           # the voxels do thin this scan
+    pred = seg.last.prediction
+    for x in (out["raw"], pred.raw_N, pred.movable_N):
+      assert x.shape == (len(pts),)
+      np.testing.assert_array_equal(x[3:], x[keep][inverse[3:]])
+    assert (out["raw"][:3] == 0).all() and (pred.probs_Nx3[:3] == 0).all()
+    assert sorted(out) == ["V", "VI", "raw"] and all(v.shape == (len(pts),) for v in out.values())
+  assert pred.pad_points == config.data.eval_points
+  off = config.copy_and_resolve_references()
+  off.eval.input_voxel = 0.0   # 0: the exact path
+  seg_off = Segmenter(off, variables)
+  exact = Segmenter(config, variables)
+  for f in frames:
+    want, got = exact(f.points_Nx4, f.pose_4x4), seg_off(f.points_Nx4, f.pose_4x4)
+    for v in want:
+      np.testing.assert_array_equal(got[v], want[v])
+  rt = Segmenter.from_checkpoint(two_stage_workdir, realtime=True)
+  assert rt.config.eval.input_voxel == REALTIME["input_voxel"] > 0 and rt.config.eval.input_stride == 1
+  assert Segmenter.from_checkpoint(two_stage_workdir, realtime=True, input_voxel=0.3).config.eval.input_voxel == 0.3
+  bad = config.copy_and_resolve_references()
+  bad.eval.input_voxel = -0.1
+  with pytest.raises(ConfigError, match=r"eval.input_voxel=-0.1: expected a voxel edge >= 0"):
+    Segmenter(bad, variables)
+
+
+def test_input_stride_gives_every_point_the_labels_of_the_kept_point_before_it(seg_parts, tiny_root):
+  from streammos_jax.segment.network import stride_thin
+  config, variables = seg_parts
+  cfg = config.copy_and_resolve_references()
+  cfg.eval.input_stride = 3
+  seg = Segmenter(cfg, variables)
+  for f in _frames(tiny_root, ["00"])[:3]:
+    pts = f.points_Nx4.copy()
+    pts[4] = np.nan
+    out = seg(pts, f.pose_4x4)
+    keep, inverse = stride_thin(pts, 3)
+    finite = np.delete(np.arange(len(pts)), 4)
+    np.testing.assert_array_equal(keep, finite[::3])
+    assert inverse[4] == -1 and out["raw"][4] == 0
+    raw = seg.last.prediction.raw_N
+    np.testing.assert_array_equal(raw[finite], raw[keep][np.arange(finite.size) // 3])
+    assert all(v.shape == (len(pts),) for v in out.values())
+  both = config.copy_and_resolve_references()
+  both.eval.input_stride, both.eval.input_voxel = 2, 0.2
+  with pytest.raises(ConfigError, match="not both"):
+    Segmenter(both, variables)

@@ -237,6 +237,8 @@ SCHEMA: dict[str, Kind] = {
     "eval.dbscan_min_samples": INT,
     "eval.min_cluster_points": INT,
     "eval.box_bottom_raise": FLOAT,
+    "eval.input_voxel": FLOAT,
+    "eval.input_stride": INT,
 }
 
 

@@ -15,6 +15,7 @@ import dataclasses
 import numpy as np
 
 from streammos_jax.data import features
+from streammos_jax.data import window_kernels as K
 
 
 def eval_pad_size(num_points: int, min_points: int) -> int:
@@ -43,30 +44,37 @@ class ScanFrame:
 def scan_frame(points_Nx4: np.ndarray, pose_4x4: np.ndarray) -> ScanFrame:
   """The finite points of a float32 [N, 4] scan, as the window builder takes them."""
   pts = np.asarray(points_Nx4, np.float32)
-  finite = np.all(np.isfinite(pts), axis=1)
-  pts_f = pts[finite]
-  return ScanFrame(np.ascontiguousarray(pts_f[:, :3]), pts_f[:, 3].copy(),
-                   np.nonzero(finite)[0].astype(np.int32), int(pts.shape[0]), np.asarray(pose_4x4, np.float64))
+  n = pts.shape[0]
+  xyz, rem, index = np.empty((n, 3), np.float32), np.empty(n, np.float32), np.empty(n, np.int32)
+  k = K.finite_split(pts, xyz, rem, index)
+  return ScanFrame(xyz[:k], rem[:k], index[:k], int(n), np.asarray(pose_4x4, np.float64))
 
 
 def eval_window(frames: list[ScanFrame], config, pad_to: int | None = None, name: str = "") -> dict:
   """The window of frames[0] (newest first, F = data.num_past_frames + 1 of them).
 
   Returns feats_FxPx7, coords_FxPx4, valid_FxP, index_P (slot -> original point, -1 padding) and
-  num_points (the current scan's size). `pad_to` forces a size at least the largest frame's
-  (windows that must stack); ValueError naming `name` when it is smaller.
+  num_points (the current scan's size). The range-view pair of coords_FxPx4 is filled for the
+  current frame only (the network projects only its points into the range view; the past
+  frames' pair is 0). `pad_to` forces a size at least the largest frame's (windows that must
+  stack); ValueError naming `name` when it is smaller.
+
+  Each frame is moved with one BLAS product (float32, as before) and then cropped, featured and
+  written into the padded arrays by one compiled loop (window_kernels.py, bit for bit
+  `features.point_features` / `features.point_coords`).
   """
   grid, sensor = config.grid, config.sensor
   F = int(config.data.num_past_frames) + 1
   if len(frames) != F:
     raise ValueError(f"{name}: eval window needs {F} frames, got {len(frames)}")
+  lo, hi = np.asarray(grid.crop_min, np.float64), np.asarray(grid.crop_max, np.float64)
   inv_t = np.linalg.inv(frames[0].pose_4x4)
-  placed = []
+  moved = []
   for fr in frames:
     m = inv_t @ fr.pose_4x4   # frame t-n -> frame t
-    xyz = fr.xyz_Nx3 @ m[:3, :3].T.astype(np.float32) + m[:3, 3].astype(np.float32)
-    placed.append((xyz, np.nonzero(features.crop_mask(xyz, grid))[0]))
-  most = max(keep.size for _, keep in placed)
+    rot, t = fr.xyz_Nx3 @ m[:3, :3].T.astype(np.float32), m[:3, 3].astype(np.float32)
+    moved.append((rot, t, K.count_inside(rot, t, lo, hi)))
+  most = max(count for _, _, count in moved)
   P = eval_pad_size(most, config.data.eval_points)
   if pad_to is not None:
     if int(pad_to) < most:
@@ -77,15 +85,28 @@ def eval_window(frames: list[ScanFrame], config, pad_to: int | None = None, name
   coords = np.zeros((F, P, 4), np.float32)     # host-computed grid coordinates (features.py)
   valid = np.zeros((F, P), bool)
   index = np.full(P, -1, np.int32)
-  for n, (fr, (xyz, keep)) in enumerate(zip(frames, placed)):
-    valid[n, :keep.size] = True
-    pts = xyz[keep]
-    feats[n, :keep.size] = features.point_features(pts, fr.remission_N[keep], grid)
-    coords[n, :keep.size] = features.point_coords(pts, grid, sensor)
-    if n == 0:
-      index[:keep.size] = fr.orig_index_N[keep]
+  bev_lo, cell, rv = _grid_constants(grid, sensor)
+  for n, (fr, (rot, t, count)) in enumerate(zip(frames, moved)):
+    k = K.place_frame(rot, t, fr.remission_N, fr.orig_index_N, lo, hi, bev_lo, cell, rv, n == 0,
+                      feats[n], coords[n], index if n == 0 else _NO_INDEX)
+    assert k == count, (k, count)
+    valid[n, :k] = True
   return {"feats_FxPx7": feats, "coords_FxPx4": coords, "valid_FxP": valid, "index_P": index,
           "num_points": frames[0].num_points}
+
+
+_NO_INDEX = np.zeros(0, np.int32)
+
+
+def _grid_constants(grid, sensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """float32 BEV origin and cell (x, y), and fov_up, d_theta, d_phi, pi of the range view, as
+  features.point_features / point_coords compute them."""
+  bev_lo = np.asarray(grid.crop_min[:2], np.float32)
+  cell = features.bev_cell_size(grid).astype(np.float32)
+  rv = np.array([np.deg2rad(sensor.fov_up_deg),
+                 np.deg2rad(sensor.fov_up_deg - sensor.fov_down_deg) / sensor.rv_height,
+                 2.0 * np.pi / sensor.rv_width, np.pi]).astype(np.float32)
+  return bev_lo, cell, rv
 
 
 class ScanHistory:

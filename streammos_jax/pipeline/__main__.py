@@ -63,6 +63,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                  help="labels to write (default: VI with a stage-2 checkpoint, else V)")
   p.add_argument("--tta", action="store_true", default=None,
                  help="4-flip test-time augmentation (default: the config's eval.tta)")
+  p.add_argument("--realtime", action="store_true",
+                 help="the sensor-rate preset (segment.segmenter.REALTIME; --set overrides it)")
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                  help="override a config value, e.g. --set eval.vote_frames=4 (repeatable)")
   p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -92,6 +94,9 @@ def main(argv: list[str] | None = None) -> int:
       folder = open_folder(args.scans)
     check_write_bag(folder, args.write_bag)
     config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage)
+    if args.realtime:
+      from streammos_jax.segment.segmenter import REALTIME
+      config_lib.apply_overrides(config, [f"eval.{k}={v!r}" for k, v in REALTIME.items()], "--realtime")
     config_lib.apply_overrides(config, args.set)
     summary = run_pipeline(folder, config, variables, args.out,
                            config_name=str(config.name),

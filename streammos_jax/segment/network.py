@@ -20,9 +20,11 @@ import time
 import jax
 import numpy as np
 
+from streammos_jax.data import window_kernels as K
 from streammos_jax.data.features import point_coords, point_features
 from streammos_jax.data.window import ScanHistory, eval_window, scan_frame
 from streammos_jax.config import validate
+from streammos_jax.errors import ConfigError
 from streammos_jax.model import streammos as model
 from streammos_jax.xla_options import compiler_options
 
@@ -97,8 +99,32 @@ def point_labels(probs_PxK: np.ndarray, raw_label: str) -> np.ndarray:
 class _Prepared:
   batch: dict
   index_P: np.ndarray
-  num_points: int
+  num_points: int               # the points the network's labels are mapped back onto
   new_sequence: bool
+  inverse_N: np.ndarray | None = None   # eval.input_voxel: each scan point's kept point (-1: none)
+
+
+def voxel_thin(points_Nx4: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+  """(keep_K, inverse_N): the first finite point of every occupied voxel of edge `voxel` (rows
+  of the scan, in order) and, for every row, the slot of its voxel's kept point (-1 where the
+  row is not finite). `eval.input_voxel`'s thinning (window_kernels.thin_voxels)."""
+  pts = np.ascontiguousarray(points_Nx4, np.float32)
+  n = pts.shape[0]
+  cells = 1 << max(int(2 * n - 1).bit_length(), 4)
+  keep, inverse = np.empty(n, np.int32), np.empty(n, np.int32)
+  k = K.thin_voxels(pts, float(voxel), keep, inverse, np.empty(cells, np.int64), np.full(cells, -1, np.int32))
+  return keep[:k], inverse
+
+
+def stride_thin(points_Nx4: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+  """(keep_K, inverse_N): every k-th finite point of the scan in its own order, and for every row
+  the slot of the kept point at or before it among the finite rows (-1 where not finite).
+  `eval.input_stride`'s thinning: for scans in sensor order (a KITTI .bin runs ring by ring, each
+  an azimuth sweep), so that a point's kept neighbour is the one k - 1 or fewer steps before it."""
+  finite = np.nonzero(np.isfinite(np.asarray(points_Nx4, np.float32)).all(axis=1))[0].astype(np.int32)
+  inverse = np.full(np.asarray(points_Nx4).shape[0], -1, np.int32)
+  inverse[finite] = np.arange(finite.size, dtype=np.int32) // int(k)
+  return finite[::int(k)], inverse
 
 
 class NetworkPredictor:
@@ -111,6 +137,13 @@ class NetworkPredictor:
     self.variables = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
     self.step_fn = step_fn or make_eval_step(config)
     self._history = ScanHistory(int(config.data.num_past_frames) + 1)
+    self.input_voxel = float(config.eval.input_voxel)
+    self.input_stride = int(config.eval.input_stride)
+    if not self.input_voxel >= 0.0:
+      raise ConfigError(f"eval.input_voxel={config.eval.input_voxel!r}: expected a voxel edge >= 0 (m; 0: off)")
+    if self.input_stride < 1 or (self.input_stride > 1 and self.input_voxel > 0.0):
+      raise ConfigError(f"eval.input_stride={self.input_stride}: expected 1 (off) or more, and not both it and "
+                        f"eval.input_voxel")
     self._memory = None
     self._since_reset = 0
 
@@ -118,9 +151,16 @@ class NetworkPredictor:
     """Host work of one scan (may run ahead in another thread, in scan order): its window."""
     if new_sequence:
       self._history.reset()
+    inverse = None
+    if self.input_voxel > 0.0:
+      keep, inverse = voxel_thin(points_Nx4, self.input_voxel)
+      points_Nx4 = points_Nx4[keep]
+    elif self.input_stride > 1:
+      keep, inverse = stride_thin(points_Nx4, self.input_stride)
+      points_Nx4 = points_Nx4[keep]
     window = eval_window(self._history.push(scan_frame(points_Nx4, pose_4x4)), self.config, name=name)
     return _Prepared(flip_window(window, self.config, self.tta), window["index_P"], window["num_points"],
-                     new_sequence)
+                     new_sequence, inverse)
 
   def dispatch(self, prep: _Prepared):
     """Starts the step (JAX runs it asynchronously); `collect` waits for it. Scans are dispatched
@@ -142,16 +182,19 @@ class NetworkPredictor:
     motion = np.asarray(motion)
     movable = None if movable is None else np.asarray(movable)
     net_ms = (time.perf_counter() - t0) * 1e3
-    n, index = prep.num_points, prep.index_P
-    keep = index >= 0
-    probs = np.zeros((n, 3), np.float32)
-    probs[index[keep]] = motion[keep]
-    raw = np.zeros(n, np.int32)
-    raw[index[keep]] = point_labels(motion[keep], e.raw_label)
-    mov, mov_probs = None, None
-    if movable is not None:
-      mov = np.zeros(n, np.int32)
-      mov[index[keep]] = point_labels(movable[keep], e.raw_label)
-      mov_probs = np.zeros((n, 3), np.float32)
-      mov_probs[index[keep]] = movable[keep]
-    return Prediction(raw, probs, mov, int(index.shape[-1]), net_ms, mov_probs)
+    inv = prep.inverse_N
+    n = prep.num_points if inv is None else inv.shape[0]   # thinned: every point of the scan
+    probs, raw = np.zeros((n, 3), np.float32), np.zeros(n, np.int32)
+    mov = None if movable is None else np.zeros(n, np.int32)
+    mov_probs = None if movable is None else np.zeros((n, 3), np.float32)
+    outputs = (motion, _NO_ROWS if movable is None else movable, e.raw_label == "static_moving", probs, raw,
+               _NO_ROWS if mov_probs is None else mov_probs, _NO_LABELS if mov is None else mov)
+    if inv is None:
+      K.map_back(prep.index_P, *outputs)
+    else:
+      K.map_back_spread(prep.index_P, inv, prep.num_points, *outputs)
+    return Prediction(raw, probs, mov, int(prep.index_P.shape[-1]), net_ms, mov_probs)
+
+
+_NO_ROWS = np.zeros((0, 3), np.float32)
+_NO_LABELS = np.zeros(0, np.int32)

@@ -31,6 +31,9 @@ from streammos_jax.segment.network import NetworkPredictor, Prediction
 from streammos_jax.voting import long_term as voting
 
 VARIANTS = ("raw", "V", "VI")
+# `from_checkpoint(..., realtime=True)`: the eval overrides of the sensor-rate preset (docs/SPEED.md,
+# "Sensor rate": 124k-point KITTI scans at a median under 100 ms on 2 cores, and its IoU cost).
+REALTIME = {"input_voxel": 0.2, "input_stride": 1}
 EXTRA_VARIANTS = ("I",)   # instance voting on the raw labels without VBV (the ablation's row)
 
 
@@ -73,10 +76,14 @@ class Segmenter:
 
   @classmethod
   def from_checkpoint(cls, path: str, *, stage: int | None = None, config_path: str | None = None,
-                      variants: Iterable[str] | None = None, **eval_overrides) -> "Segmenter":
+                      variants: Iterable[str] | None = None, realtime: bool = False,
+                      **eval_overrides) -> "Segmenter":
     """The best (else latest) checkpoint of the newest (or given) stage under `path`, with its own
-    config (or `config_path`'s) and `eval.*` overrides, e.g. `tta=False, vote_frames=4`."""
+    config (or `config_path`'s) and `eval.*` overrides, e.g. `tta=False, vote_frames=4`.
+    `realtime`: the sensor-rate preset (REALTIME, under any override given here)."""
     config, variables, _, _ = load_model(path, config_path, stage)
+    if realtime:
+      eval_overrides = {**REALTIME, **eval_overrides}
     apply_overrides(config, [f"eval.{k}={v!r}" for k, v in eval_overrides.items()])
     return cls(config, variables, variants=variants)
 

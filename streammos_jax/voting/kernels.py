@@ -21,13 +21,7 @@ from llvmlite import ir
 from numba.core import cgutils, types
 from numba.extending import intrinsic
 
-
-def _jit(fn):
-  """njit with the on-disk cache, or without it where numba finds no usable cache directory."""
-  try:
-    return numba.njit(cache=True, nogil=True)(fn)
-  except RuntimeError:   # "cannot cache function ...: no locator available"
-    return numba.njit(nogil=True)(fn)
+from streammos_jax.compiled import njit as _jit
 
 
 # ------------------------------------------------------------------------------------------------
