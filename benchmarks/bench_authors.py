@@ -50,7 +50,7 @@ import tempfile
 import numpy as np
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SHARED = os.path.join(os.path.dirname(REPO), "shared")
+SHARED = os.environ.get("STREAMMOS_SHARED") or os.path.join(os.path.dirname(REPO), "shared")   # config/paths.py
 SEQ_DIR = os.path.join(SHARED, "data", "semantickitti-sample", "sequences", "00")
 WEIGHTS = os.path.join(SHARED, "reference", "authors-parity", "state_dict_stage1.npz")
 FRAMES = list(range(2, 10))   # current frames of the stream; 2 and 3 warm up
@@ -95,7 +95,7 @@ OURS = r'''
 import json, sys, time
 weights, data = sys.argv[1], sys.argv[2]
 import jax, numpy as np
-from configs import streammos_v
+from streammos_jax.configs import streammos_v
 from streammos_jax.convert_torch import convert, load_state_dict
 from streammos_jax.model.streammos import initial_memory
 from streammos_jax.segment.network import make_eval_step
@@ -138,7 +138,7 @@ def their_padding(xyzi_Mx4: np.ndarray, n: int) -> np.ndarray:
 def build_windows(small: int, large_pad: int) -> tuple[dict[str, np.ndarray], dict[str, str]]:
   """Both sides' inputs for every streamed frame and size: {npz key: array}, {size: its label}."""
   sys.path.insert(0, REPO)
-  from configs import streammos_v
+  from streammos_jax.configs import streammos_v
   from streammos_jax.data import kitti_io
   from streammos_jax.data.window import eval_window, scan_frame
   config = streammos_v.get_config()
