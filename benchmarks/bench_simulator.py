@@ -21,7 +21,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from streammos_jax.synthetic import hdl64e, kitti_sim, kitti_world  # noqa: E402
+from streammos_jax.synthetic import hdl64e  # noqa: E402
+from streammos_jax.synthetic.kitti import sim as kitti_sim  # noqa: E402
+from streammos_jax.synthetic.kitti import world as kitti_world  # noqa: E402
 from streammos_jax.synthetic import sensor, simulate, world  # noqa: E402
 
 

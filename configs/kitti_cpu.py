@@ -11,7 +11,7 @@ range view (64 x 2048, +3 to -25 deg) so that real 124k-point scans go in whole,
 grid (0.39 m cells, memory 32 x 32 tokens); training resamples 20,000 points per frame; the
 smallest eval bucket stays 32,768 (a real scan, ~120k points in the crop, pads to 131,072). Data:
 the simulator's `kitti` preset (train 11-19, val 20, test 21, 50 frames each;
-streammos_jax/synthetic/kitti_sim.py), generated on first use. Real scans are never used to train,
+streammos_jax/synthetic/kitti/sim.py), generated on first use. Real scans are never used to train,
 tune or select: the real-data table is a measurement (docs/RESULTS.md).
 
 A curriculum: stage 1 starts from the small model's stage-1 weights (`train.init_from = "ckpt"`,

@@ -1,4 +1,4 @@
-"""StreamMOS-V fine-tuned on real SemanticKITTI scans, mixed with simulated windows, on this 2-core CPU.
+"""StreamMOS-V fine-tuned on real SemanticKITTI scans, chosen on held-out real scans, on this 2-core CPU.
 
     export STREAMMOS_SHARED=../shared                                            # data/, reference/ (config/paths.py)
     python train.py --stage 1                                                    # the small model, ckpt/ (first)
@@ -6,53 +6,52 @@
     python train.py --stage 2 --config configs/kitti_real.py --workdir ckpt_real
     streammos-real-table --checkpoint ckpt_real                                  # mini 04, 05, 07 only
 
-Deltas from configs/small.py, whose network, 64 m crop and range view it keeps (the small model's
-weights go in unchanged; real scans are cropped to +-32 m): the training runs come from the 60 real
-labelled scans of $STREAMMOS_SHARED/data/semantickitti-train (sequences 00, 01, 02, 03, 06, 10; 48 runs of
-T = 3 windows) and half of every epoch from the simulator's small-preset training runs
-(`data.mix_fraction = 0.5`: 392 simulated runs once each, the real runs cycled to as many
-samples: 784 samples, 196 steps an epoch), so that the motion the simulator taught is kept while
-the real scans teach what real static structure looks like. Every stage-1 frame of the folder is
-used (`train_frame_list = "all"`: the authors' list keeps 1 of sequence 03's 10 static scans,
-and static real structure is what the simulator-only model calls moving). Copy-paste is the
-authors' (`copy_paste_draw = "class"`, objects of at least 10 points, from the real training
-scans' instances). Stage 1 starts from the small model's stage-1 weights (`train.init_from =
-"ckpt"`; `--set train.init_from=ckpt_kitti` starts from kitti_cpu's stage 1, its memory
-embedding resized) at half the small model's learning rate, 0.5 epoch (98 steps), decayed x0.1
-after 0.4 epoch (step 78); stage 2 trains the movable head for 0.2 epoch (39 steps). Validation runs once,
-at the end, on simulated val 04 (nothing is selected: the last checkpoint is the one used).
-Real mini 04/05/07 is never trained, tuned or selected on.
-
-Measured on this 2-core CPU (docs/RESULTS.md, "Training on real scans"): stage 1 steps at 5.6 s
-alone (steps 60-98 of seed 2), about 10 minutes for the 98 steps with compilation and the final
-validation; 754 s wall for seed 2 (other work beside it part of the time) and 1079-1141 s with a
-second training sharing the cores. Stage 2: 82 s alone, 129-165 s shared. Real mini, three seeds
-(stage 2): raw 31.11 +- 2.66, V 31.58 +- 2.80, VI 32.75 +- 1.69 (simulator only: raw 18.48).
+Deltas from configs/kitti_real_v1.py (the first recipe, which could collapse unseen):
+- A real validation signal. Sequences 01 and 10 of $STREAMMOS_SHARED/data/semantickitti-train (the
+  ones with the most real movers: 6 and 3 moving cars) are held out; training reads 00, 02, 03, 06
+  (32 runs of T = 3) mixed half and half with the simulator's runs as before. Validation runs on
+  the starting model (step 0) and every 20 steps on the held-out real scans, whose moving IoU
+  selects the checkpoint (the starting model stays a candidate, so a fine-tune that collapses
+  hands back its start), with simulated val 04 reported beside it (`data.watch_*`). A held-out
+  sequence the folder lacks, or one also trained on, stops training in one line.
+- Pastes a network cannot tell from real objects: turned about the sensor's axis, so each keeps
+  the range, elevation, density and ring pattern it was scanned at (`paste_placement =
+  "same_range"`), its base on the local ground; the scene behind it removed in a 64 x 2048 range
+  image, an HDL-64E's rings and azimuth steps (`paste_shadow_rv`).
+- Real pedestrians and cyclists: half the pastes come from $STREAMMOS_SHARED/data/kitti-instances
+  (21 pedestrians, 12 cyclists, 30 cars from KITTI HDL-64E scans; a kind, then an object), with
+  speeds of their class: |v| ~ U(2, 15) m/s for vehicles, U(2, 8) for two-wheelers, U(1, 3) for
+  persons, and a fifth of all pastes parked or standing (|v| = 0, labelled static).
+- Stage 2 leaves the moving head as stage 1 chose it: the frozen network's batch norm in
+  inference mode (`stage2.frozen_mode`), so its running statistics no longer drift on the movable
+  head's batches.
+Measured on this 2-core CPU (docs/RESULTS.md, "The held-out recipe"), from the seed-0 simulator
+model, fine-tuning seeds 0-2, real mini (stage 2, raw / V / VI): 36.64 +- 4.10 (worst 33.82) /
+36.86 +- 4.72 / 38.13 +- 3.54 (worst 35.53); the first recipe from the same model: V1_SUMMARY.
+Stage 1: 98 steps, 835-898 s wall beside a second run; stage 2: 158-178 s.
 """
-from streammos_jax.configs import small
+from streammos_jax.configs import kitti_real_v1
 
-REAL_TRAIN = "$STREAMMOS_SHARED/data/semantickitti-train"   # config/paths.py
+REAL_TRAIN = kitti_real_v1.REAL_TRAIN
 
 
 def get_config():
-  c = small.get_config()
+  c = kitti_real_v1.get_config()
   c.name = "kitti_real"
-  c.data.root = REAL_TRAIN
-  c.data.train_sequences = ("00", "01", "02", "03", "06", "10")
-  c.data.train_frame_list = "all"
-  c.data.val_root = "data/synthetic"      # simulated val 04 (small preset), once at the end
-  c.data.mix_root = "data/synthetic"
-  c.data.mix_sequences = ("00", "01", "02", "03")
-  c.data.mix_fraction = 0.5
-  c.data.augment.copy_paste_max = 8
-  c.data.augment.copy_paste_draw = "class"
-  c.data.augment.copy_paste_min_points = 10
-  c.train.init_from = "ckpt"
-  c.train.lr = 0.01
-  c.train.epochs = 0.5
-  c.train.decay_every_epochs = 0.4
-  c.train.eval_every_epochs = 1           # epoch 1 is never reached: validation only at the last step
-  c.train.checkpoint_every = 50
-  c.stage2.epochs = 0.2
-  c.stage2.decay_every_epochs = 0.15
+  c.data.train_sequences = ("00", "02", "03", "06")
+  c.data.val_root = REAL_TRAIN
+  c.data.val_sequences = ("01", "10")
+  c.data.watch_root = "data/synthetic"
+  c.data.watch_sequences = ("04",)
+  c.data.missing_sequences = "error"
+  a = c.data.augment
+  a.paste_placement = "same_range"
+  a.paste_shadow_rv = (64, 2048)
+  a.instance_bank = "$STREAMMOS_SHARED/data/kitti-instances"
+  a.instance_bank_share = 0.5
+  a.copy_paste_min_speeds = (2.0, 2.0, 1.0)
+  a.copy_paste_moving_p = 0.8
+  c.train.validate_start = True
+  c.train.eval_every_steps = 20
+  c.stage2.frozen_mode = "inference"
   return c

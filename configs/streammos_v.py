@@ -41,6 +41,9 @@ def get_config() -> ml_collections.ConfigDict:
   c.data.frame_list_file = "$STREAMMOS_SHARED/reference/train_split_dynamic_pointnumber.txt"  # that list
   c.data.missing_sequences = "warn"     # a listed sequence the root lacks: one line, trained without; "error"
   c.data.val_root = ""                  # folder of data.val_sequences ("": data.root)
+  c.data.watch_root = ""                # a second in-training validation folder, reported only ("": none)
+  c.data.watch_sequences = ()
+  c.data.require_movers = True          # a training folder without any moving point stops training
   c.data.mix_root = ""                  # a second folder mixed into training (configs/kitti_real.py: the simulator)
   c.data.mix_sequences = ()             # its training sequences
   c.data.mix_fraction = 0.0             # share of every epoch's samples from mix_root (0: no mix)
@@ -63,6 +66,13 @@ def get_config() -> ml_collections.ConfigDict:
   c.data.augment.copy_paste_bank = "full"      # every instance of the training frames [code]; "sampled": ours
   c.data.augment.copy_paste_draw = "class"     # a semantic class uniformly, then an object [code]; "kind"
   c.data.augment.copy_paste_min_points = 10    # bank objects of fewer points are never pasted [code]
+  c.data.augment.copy_paste_min_speeds = (0.0, 0.0, 0.0)  # |v| ~ U(min, max) per kind ([code]: 0)
+  c.data.augment.copy_paste_moving_p = 1.0     # share of pastes that move ([code]: all draw a speed)
+  c.data.augment.paste_placement = "anywhere"  # any free ground point [code]; "same_range": turned about the sensor
+  c.data.augment.paste_shadow = True           # the scene behind a paste removed along the rays [code]
+  c.data.augment.paste_shadow_rv = (0, 0)      # rows, columns of that test's range image (0: sensor.rv_*)
+  c.data.augment.instance_bank = ""            # a folder of real objects to paste too (data/instance_bank.py)
+  c.data.augment.instance_bank_share = 0.0     # the share of pastes drawn from it
 
   c.model = ml_collections.ConfigDict()
   c.model.point_channels = 64
@@ -113,6 +123,9 @@ def get_config() -> ml_collections.ConfigDict:
   c.train.checkpoint_every = 500
   c.train.eval_every_epochs = 1
   c.train.val_frames = -1             # frames of the val split used for the in-training IoU (-1: all)
+  c.train.eval_every_steps = 0        # also validate every N steps (0: only per eval_every_epochs)
+  c.train.validate_start = True       # a fine-tune (init_from, stage 2) validates its starting model
+  c.train.collapse_ratio = 1.0 / 3.0  # warn when val moving recall ends below this share of the start's
   c.train.keep_checkpoints = 2
 
   c.stage2 = ml_collections.ConfigDict()

@@ -97,8 +97,8 @@ def test_missing_sequences_can_be_an_error(tmp_path):
 
 @needs_train
 def test_kitti_real_config_mixes_real_and_simulated_runs(tiny_root):
-  from configs import kitti_real
-  c = kitti_real.get_config()
+  from configs import kitti_real_v1   # the first recipe: all six sequences (kitti_real: test_real_recipe.py)
+  c = kitti_real_v1.get_config()
   c.data.root = TRAIN_ROOT
   c.data.mix_root = c.data.val_root = tiny_root        # stands in for data/synthetic here
   c.data.mix_sequences, c.data.val_sequences = ("00", "01"), ("02",)
@@ -279,11 +279,13 @@ def test_seed_summary_known_answer(tmp_path, capsys):
 
 
 def test_evaluate_reads_val_and_test_from_val_root():
-  from configs import kitti_real, small
+  from configs import kitti_real, kitti_real_v1, small
   from streammos_jax.data.training_data import split_root
-  c = kitti_real.get_config()
+  c = kitti_real_v1.get_config()
   assert split_root(c, "val") == split_root(c, "test") == "data/synthetic"
   assert split_root(c, "train") == c.data.root == "$STREAMMOS_SHARED/data/semantickitti-train"
+  c = kitti_real.get_config()          # the held-out real split: val 01, 10 of the training folder
+  assert split_root(c, "val") == c.data.root and c.data.val_sequences == ("01", "10")
   s = small.get_config()
   assert split_root(s, "val") == s.data.root == "data/synthetic"
 

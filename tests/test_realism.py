@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 from streammos_jax.data import kitti_io
-from streammos_jax.synthetic import kitti_sim, realism, simulate
-from streammos_jax.synthetic import realism_stats as rs
+from streammos_jax.synthetic import simulate
+from streammos_jax.synthetic.kitti import sim as kitti_sim
+from streammos_jax.synthetic.realism import report as realism
+from streammos_jax.synthetic.realism import stats as rs
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SAMPLE = os.path.join(REPO, "..", "shared", "data", "semantickitti-sample")

@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 
 from streammos_jax.data import kitti_io
 from streammos_jax.synthetic import __main__ as cli
-from streammos_jax.synthetic import simulate, source, world
+from streammos_jax.synthetic import classes, simulate, source, world
 
 FRAMES = 12
 SPLITS = {"train": ["00", "01", "02", "03"], "val": ["04"], "test": ["05"]}
@@ -231,7 +231,7 @@ def test_moving_rule_and_stop_and_go():
     assert (ag.moving(t) == (ag.speed[t] >= world.MOVING_SPEED)).all()
     sem = w.dynamic_prims(t)["box"].sem
     assert set(np.unique(sem).tolist()) <= {10, 18, 31, 252, 253, 258}
-  vehicles = np.isin(ag.sem, (world.CAR, world.TRUCK))
+  vehicles = np.isin(ag.sem, (classes.CAR, classes.TRUCK))
   stop_and_go = vehicles & (ag.speed.min(0) < 0.1) & (ag.speed.max(0) > 2.0)
   assert stop_and_go.sum() >= 3
   assert w.ego_speed.max() <= 15.5 and w.ego_speed.min() >= 0.0
@@ -246,7 +246,7 @@ KITTI_COLUMNS = 543                  # a quarter of the HDL-64E's 2172 firings: 
 
 @pytest.fixture(scope="module")
 def kitti_root(tmp_path_factory) -> str:
-  from streammos_jax.synthetic import kitti_sim
+  from streammos_jax.synthetic.kitti import sim as kitti_sim
   root = str(tmp_path_factory.mktemp("kitti"))
   for seq in ("12", "13"):
     kitti_sim.write_sequence(root, seq, 3, seed=0, columns=KITTI_COLUMNS,
@@ -271,7 +271,7 @@ def test_kitti_sensor_geometry():
 
 
 def test_kitti_world_mount_speeds_and_stop_and_go():
-  from streammos_jax.synthetic import kitti_world
+  from streammos_jax.synthetic.kitti import world as kitti_world
   kinds = {}
   for i, kind in enumerate(("residential", "city", "highway")):
     w = kitti_world.build_kitti_world(np.random.default_rng([5, i]), 40, scene_kind=kind)
@@ -297,8 +297,31 @@ def test_kitti_world_mount_speeds_and_stop_and_go():
   assert (stop_and_go | slow).sum() >= 1
 
 
+def test_kitti_pedestrians_stand_on_slabs_and_read_zero_with_range():
+  """Pedestrians on a raised sidewalk stand on its slab, not in it; persons and cyclists read
+  remission 0 on a share of returns that grows with range, other things do not."""
+  from streammos_jax.synthetic.kitti import world as kitti_world
+  from streammos_jax.synthetic.primitives import PartBuilder
+  b = PartBuilder()
+  b.add("box", (10.0, 5.0, -0.1, 2.0, 1.0, 0.25, np.pi / 2), classes.SIDEWALK)   # top 0.15
+  b.add("box", (0.0, 0.0, 0.5, 1.0, 1.0, 0.5, 0.0), classes.CAR)
+  boxes = b.build()["box"]
+  xy = np.array([[[10.5, 6.5], [11.5, 5.0], [0.0, 0.0]]])           # in (rotated), out, car
+  z = kitti_world.stand_on_slabs(boxes, xy, np.zeros((1, 3)))
+  np.testing.assert_allclose(z, [[0.15, 0.0, 0.0]])
+  w = kitti_world.build_kitti_world(np.random.default_rng([5, 0]), 10, scene_kind="residential")
+  peds = w.track.sem == classes.PERSON
+  ground = w.ground.height(w.track.xy[..., 0], w.track.xy[..., 1])
+  lift = (w.track.z - ground)[:, peds]
+  assert (lift >= -1e-9).all() and (lift > 0.09).any() and lift.max() < 0.17
+  sem = np.array([classes.PERSON, 254, classes.BICYCLIST, 253, classes.CAR, classes.ROAD])
+  near, far = w.part_zero_rate(sem, np.full(6, 8.0)), w.part_zero_rate(sem, np.full(6, 35.0))
+  assert (near == 0).all() and (far[:4] > 0.2).all() and (far[4:] == 0).all()
+  assert w.part_zero_rate(sem[:1], np.array([300.0]))[0] == kitti_world.ZERO_MAX
+
+
 def test_kitti_layout_labels_and_order(kitti_root):
-  from streammos_jax.synthetic import realism_stats
+  from streammos_jax.synthetic.realism import stats as realism_stats
   for seq in ("12", "13"):
     d = os.path.join(kitti_root, "sequences", seq)
     assert kitti_io.list_scans(d) == [0, 1, 2]

@@ -1,5 +1,5 @@
 """The simulator's "memory" mover profile (small_memory preset) and its statistics
-(memory_stats): the default profile's output is unchanged, the memory profile has more slow,
+(memory.stats): the default profile's output is unchanged, the memory profile has more slow,
 stop-and-go and reappearing movers, the statistics give known answers on a hand-built sequence,
 ensure_generated writes a missing synthetic_memory root, and the CLI names a missing root."""
 from __future__ import annotations
@@ -12,7 +12,9 @@ import pytest
 
 from configs import small
 from streammos_jax.data import kitti_io
-from streammos_jax.synthetic import memory_movers, memory_stats, simulate, world
+from streammos_jax.synthetic import simulate, world
+from streammos_jax.synthetic.memory import movers as memory_movers
+from streammos_jax.synthetic.memory import stats as memory_stats
 
 # sha256 of small's sequence 05, 5 frames, seed 0, computed from the code before the memory
 # profile existed: the default profile must keep writing exactly these bytes.

@@ -43,7 +43,7 @@ def resolve(value: str, key: str) -> str:
   return os.path.join(shared_root(f"{key}={value}", f"override {key}"), rest)
 
 
-FOLDER_KEYS = ("data.root", "data.val_root", "data.mix_root")
+FOLDER_KEYS = ("data.root", "data.val_root", "data.mix_root", "data.watch_root", "data.augment.instance_bank")
 
 
 def resolve_folders(config):

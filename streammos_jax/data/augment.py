@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+import types
 
 import numpy as np
 from scipy import ndimage
@@ -94,6 +95,22 @@ class BankObject:
   kind: str           # vehicle | two_wheeler | person
   heading: float      # principal x/y axis angle (rad)
   radius: float       # x/y half extent (m)
+  source_xyz: np.ndarray | None = None   # where it was scanned: centre x, y and lowest z (sensor frame)
+  base_lift: float = 0.0                 # its lowest point above the ground it stood on (m)
+
+
+def object_heading(xyz_Kx3: np.ndarray) -> float:
+  """The principal x/y axis angle of a centred object (rad)."""
+  cov = np.cov(xyz_Kx3[:, :2].T) if xyz_Kx3.shape[0] > 2 else np.eye(2)
+  w, v = np.linalg.eigh(cov)
+  return float(np.arctan2(v[1, -1], v[0, -1]))
+
+
+def _ground_z(xyz_Nx3: np.ndarray, ground_N: np.ndarray, centre_2: np.ndarray, radius: float) -> float | None:
+  """Median height of the ground points within `radius` (x/y) of `centre_2`, or None."""
+  g = xyz_Nx3[ground_N]
+  near = np.sum((g[:, :2] - centre_2) ** 2, axis=1) <= radius * radius
+  return float(np.median(g[near, 2])) if near.sum() >= 3 else None
 
 
 def _kind(static_id: int) -> str:
@@ -115,33 +132,35 @@ def extract_objects(points_Nx4: np.ndarray, labels_N: np.ndarray, min_points: in
     return out
   keys = sem[sel] * (1 << 16) + inst[sel]
   idx_sel = np.nonzero(sel)[0]
+  ground = np.isin(sem, GROUND_IDS) & np.all(np.isfinite(points_Nx4), axis=1)
   for key in np.unique(keys):
     idx = idx_sel[keys == key]
     if idx.size < min_points:
       continue
     pts = points_Nx4[idx].astype(np.float64)
-    xyz = pts[:, :3].copy()
-    xyz[:, :2] -= xyz[:, :2].mean(axis=0)
-    xyz[:, 2] -= xyz[:, 2].min()
-    cov = np.cov(xyz[:, :2].T) if idx.size > 2 else np.eye(2)
-    w, v = np.linalg.eigh(cov)
-    heading = float(np.arctan2(v[1, -1], v[0, -1]))
+    centre = np.array([*pts[:, :2].mean(axis=0), pts[:, 2].min()])
+    xyz = pts[:, :3] - centre
+    heading = object_heading(xyz)
     sid = int(key >> 16)
     sid = label_maps.MOVING_TO_STATIC.get(sid, sid)
     radius = float(np.max(np.linalg.norm(xyz[:, :2], axis=1)))
+    g = _ground_z(points_Nx4[:, :3], ground, centre[:2], radius + 1.5)
+    lift = 0.0 if g is None else float(np.clip(centre[2] - g, 0.0, 0.5))
     out.append(BankObject(xyz.astype(np.float32), pts[:, 3].astype(np.float32), sid,
-                          _kind(sid), heading, radius))
+                          _kind(sid), heading, radius, centre, lift))
   return out
 
 
 class ObjectBank:
-  """Objects from the labelled frames of a dataset (evenly spaced frames, capped size)."""
+  """Objects from the labelled frames of a dataset (evenly spaced frames, capped size), and
+  `external` ones from an instance bank folder (data/instance_bank.py)."""
 
-  def __init__(self, objects: list[BankObject]):
+  def __init__(self, objects: list[BankObject], external: list[BankObject] | None = None):
     self.objects = objects
+    self.external = list(external or [])
 
   def __len__(self) -> int:
-    return len(self.objects)
+    return len(self.objects) + len(self.external)
 
   @classmethod
   def build(cls, dataset, max_objects: int = 512, max_frames: int = 64, min_points: int = 20,
@@ -177,9 +196,13 @@ class LazyBank:
       if self._bank is None:
         aug = self._dataset.data_cfg.augment
         full = aug.copy_paste_bank == "full"   # 'full' [code] | 'sampled' (ours)
-        self._bank = ObjectBank.build(self._dataset, max_objects=-1 if full else 512,
-                                      max_frames=-1 if full else 64,
-                                      min_points=int(aug.copy_paste_min_points))
+        bank = ObjectBank.build(self._dataset, max_objects=-1 if full else 512,
+                                max_frames=-1 if full else 64,
+                                min_points=int(aug.copy_paste_min_points))
+        if aug.instance_bank:
+          from streammos_jax.data.instance_bank import load_instance_bank   # it imports this module
+          bank.external = load_instance_bank(aug.instance_bank, int(aug.copy_paste_min_points))
+        self._bank = bank
       return self._bank
 
 
@@ -193,6 +216,7 @@ class PastedObject:
   velocity_2: np.ndarray    # m/s in reference x/y
   mos: int                  # 0 / 1 / 2
   movable: int              # 2
+  kind: str = "vehicle"     # vehicle | two_wheeler | person
 
 
 def speed_label(speed: float) -> int:
@@ -206,7 +230,7 @@ def speed_label(speed: float) -> int:
 
 @dataclasses.dataclass(frozen=True)
 class PasteStyle:
-  """How objects and speeds are drawn (config `data.augment`; docs/DEVIATIONS.md).
+  """How objects and speeds are drawn, and where objects go (config `data.augment`; docs/DEVIATIONS.md).
 
   authors [code]: a class uniformly among the classes present, then an object of it; every
   object gets |v| ~ U(0, max_speed[kind]) with max (15, 8, 3) m/s. Their classes are the eight
@@ -214,26 +238,65 @@ class PasteStyle:
   person), so `balance="class"` draws over semantic classes; `"kind"` (configs/small.py's
   measured recipe) over the three kinds. Ours: an object uniformly from the bank; a speed
   U(0, (12, 7, 2.5)) with probability 0.6, else 0 (parked objects too).
+
+  Switches beyond both: `min_speed` (|v| ~ U(min, max) per kind), `external_p` (the share of
+  objects drawn from the instance bank, by kind), `placement` "anywhere" (the authors': any free
+  ground point, the object turned at random) or "same_range" (turned about the sensor's axis, so
+  it keeps the range, elevation, density and ring pattern it was scanned at, its base on the
+  local ground), and `shadow` (the scene behind an object removed along the sensor's rays).
   """
   max_speed: tuple = AUTHORS_MAX_SPEED
   moving_p: float = 1.0
   balance: str = "class"        # class [code] | kind | object (ours: uniform over the bank)
+  min_speed: tuple = (0.0, 0.0, 0.0)
+  external_p: float = 0.0
+  placement: str = "anywhere"   # anywhere [code] | same_range
+  shadow: bool = True
 
   @classmethod
   def from_config(cls, aug_cfg) -> "PasteStyle":
+    extra = {"min_speed": tuple(aug_cfg.copy_paste_min_speeds), "placement": aug_cfg.paste_placement,
+             "external_p": float(aug_cfg.instance_bank_share) if aug_cfg.instance_bank else 0.0,
+             "shadow": bool(aug_cfg.paste_shadow)}
     if aug_cfg.copy_paste_style == "ours":
-      return cls(tuple(MAX_SPEED[k] for k in KINDS), 0.6, "object")
-    return cls(tuple(aug_cfg.copy_paste_speeds), 1.0, aug_cfg.copy_paste_draw)
+      return cls(tuple(MAX_SPEED[k] for k in KINDS), 0.6, "object", **extra)
+    return cls(tuple(aug_cfg.copy_paste_speeds), float(aug_cfg.copy_paste_moving_p),
+               aug_cfg.copy_paste_draw, **extra)
 
 
 def _draw_object(bank: ObjectBank, style: PasteStyle, rng: np.random.Generator) -> BankObject:
+  objects = bank.objects
+  if bank.external and style.external_p > 0 and (not objects or rng.random() < style.external_p):
+    objects = bank.external
+    kinds = sorted({o.kind for o in objects})     # the instance bank: a kind, then an object of it
+    members = [o for o in objects if o.kind == kinds[rng.integers(len(kinds))]]
+    return members[rng.integers(len(members))]
   if style.balance == "object":
-    return bank.objects[rng.integers(len(bank))]
+    return objects[rng.integers(len(objects))]
   key = (lambda o: o.static_id) if style.balance == "class" else (lambda o: o.kind)
-  groups = sorted({key(o) for o in bank.objects})
+  groups = sorted({key(o) for o in objects})
   group = groups[rng.integers(len(groups))]
-  members = [o for o in bank.objects if key(o) == group]
+  members = [o for o in objects if key(o) == group]
   return members[rng.integers(len(members))]
+
+
+def _ground_heights(xyz_Nx3, ground_N, lo, shape, cell) -> np.ndarray:
+  """Mean ground height per BEV cell (NaN where a cell has no ground point)."""
+  c = np.floor((xyz_Nx3[ground_N, :2] - lo) / cell).astype(int)
+  ok = np.all((c >= 0) & (c < shape), axis=1)
+  flat = c[ok, 0] * shape[1] + c[ok, 1]
+  n = np.bincount(flat, minlength=shape[0] * shape[1])
+  z = np.bincount(flat, xyz_Nx3[ground_N][ok, 2], minlength=shape[0] * shape[1])
+  with np.errstate(invalid="ignore", divide="ignore"):
+    return (z / n).reshape(shape)
+
+
+def _local_ground(heights, centre_2, lo, cell, reach: int = 2) -> float | None:
+  """Median of the ground cells within `reach` cells of `centre_2`, or None."""
+  i, j = np.floor((centre_2 - lo) / cell).astype(int)
+  patch = heights[max(i - reach, 0):i + reach + 1, max(j - reach, 0):j + reach + 1]
+  vals = patch[np.isfinite(patch)]
+  return float(np.median(vals)) if vals.size else None
 
 
 def plan_copy_paste(bank: ObjectBank, ref_xyz_Nx3: np.ndarray, ref_sem_N: np.ndarray | None,
@@ -276,16 +339,28 @@ def plan_copy_paste(bank: ObjectBank, ref_xyz_Nx3: np.ndarray, ref_sem_N: np.nda
     c1 = np.clip(c1, 0, shape)
     return slice(c0[0], c1[0]), slice(c0[1], c1[1])
 
+  heights = _ground_heights(xyz, ground, lo, shape, cell) if style.placement == "same_range" else None
   out = []
   for _ in range(num_objects):
     obj = _draw_object(bank, style, rng)
+    k = KINDS.index(obj.kind)
     yaw = rng.uniform(-np.pi, np.pi)
     direction = obj.heading + yaw + (np.pi if rng.random() < 0.5 else 0.0)
-    vmax = style.max_speed[KINDS.index(obj.kind)]
-    speed = rng.uniform(0.0, vmax) if rng.random() < style.moving_p else 0.0
-    vel = speed * np.array([np.cos(direction), np.sin(direction)])
-    for _ in range(tries):
-      g = xyz[cand[rng.integers(cand.size)]]
+    vmax = style.max_speed[k]
+    speed = rng.uniform(style.min_speed[k], vmax) if rng.random() < style.moving_p else 0.0
+    for attempt in range(tries):
+      if heights is not None and obj.source_xyz is not None:
+        turn = yaw if attempt == 0 else rng.uniform(-np.pi, np.pi)   # about the sensor's axis
+        placed = _same_range(obj, turn, heights, lo, hi, cell)
+        if placed is None:
+          continue
+        placed, g = placed
+        direction = (rng.uniform(-np.pi, np.pi) if obj.kind == "person"
+                     else obj.heading + turn + (np.pi if rng.random() < 0.5 else 0.0))
+      else:
+        g = xyz[cand[rng.integers(cand.size)]]
+        placed = None
+      vel = speed * np.array([np.cos(direction), np.sin(direction)])
       end = g[:2] - vel * max_shift
       rad = obj.radius + 0.2
       s0, s1 = footprint(g[:2], rad), footprint(end, rad)
@@ -293,12 +368,30 @@ def plan_copy_paste(bank: ObjectBank, ref_xyz_Nx3: np.ndarray, ref_sem_N: np.nda
         continue
       occ[s0] = True
       occ[s1] = True
-      c, s = np.cos(yaw), np.sin(yaw)
-      rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-      placed = obj.xyz_Kx3.astype(np.float64) @ rot.T + np.array([g[0], g[1], g[2]])
-      out.append(PastedObject(placed, obj.remission_K, vel, speed_label(speed), 2))
+      if placed is None:
+        c, s = np.cos(yaw), np.sin(yaw)
+        rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+        placed = obj.xyz_Kx3.astype(np.float64) @ rot.T + np.array([g[0], g[1], g[2]])
+      out.append(PastedObject(placed, obj.remission_K, vel, speed_label(speed), 2, obj.kind))
       break
   return out
+
+
+def _same_range(obj: BankObject, turn: float, heights, lo, hi, cell):
+  """The object turned by `turn` about the sensor's z axis, its base on the local ground there:
+  (points [K, 3], its new centre on the ground [3]), or None where it leaves the crop or has no
+  ground under it."""
+  c, s = np.cos(turn), np.sin(turn)
+  rot = np.array([[c, -s], [s, c]])
+  centre = rot @ obj.source_xyz[:2]
+  if np.hypot(*centre) <= 4.0 or np.any(centre < lo + 2) or np.any(centre > hi - 2):
+    return None
+  ground = _local_ground(heights, centre, lo, cell)
+  if ground is None:
+    return None
+  xy = (obj.xyz_Kx3[:, :2].astype(np.float64) + obj.source_xyz[:2]) @ rot.T
+  z = obj.xyz_Kx3[:, 2:3].astype(np.float64) + ground + obj.base_lift
+  return np.concatenate([xy, z], axis=1), np.array([centre[0], centre[1], ground])
 
 
 # ----------------------------------------------------------------------------- drawing
@@ -317,8 +410,13 @@ def _rv_pixels(xyz_Nx3: np.ndarray, sensor) -> tuple[np.ndarray, np.ndarray, np.
 
 def paste_into_frame(xyz_Nx3, remission_N, mos_N, movable_N, objects: list[PastedObject],
                      frame_from_ref_4x4: np.ndarray, frames_before_ref: int, dt: float, sensor,
-                     margin: float = 0.3, index_N: np.ndarray | None = None):
+                     margin: float = 0.3, index_N: np.ndarray | None = None, shadow: bool = True,
+                     shadow_rv: tuple[int, int] = (0, 0)):
   """Draws the objects into one frame (its sensor coordinates), removing occluded points.
+
+  `shadow` False keeps the scene behind the objects (a probe of whether a network looks for the
+  shadow); `shadow_rv` (rows, columns; 0: the sensor's range view) is the range image the
+  occlusion test runs in, e.g. (64, 2048) for an HDL-64E's rings and azimuth steps.
 
   In the frame `frames_before_ref` frames before the reference, an object sits at -v * n * dt.
   Background points behind an object's range-view pixel (3x3 dilated) are removed; object points
@@ -329,6 +427,9 @@ def paste_into_frame(xyz_Nx3, remission_N, mos_N, movable_N, objects: list[Paste
     index_N = np.arange(xyz_Nx3.shape[0], dtype=np.int32)
   if not objects:
     return xyz_Nx3, remission_N, mos_N, movable_N, index_N
+  if shadow_rv[0] > 0 and shadow_rv[1] > 0:
+    sensor = types.SimpleNamespace(rv_height=int(shadow_rv[0]), rv_width=int(shadow_rv[1]),
+                                   fov_up_deg=sensor.fov_up_deg, fov_down_deg=sensor.fov_down_deg)
   h, w = int(sensor.rv_height), int(sensor.rv_width)
   obj_xyz, obj_rem, obj_mos, obj_mov = [], [], [], []
   for o in objects:
@@ -344,7 +445,7 @@ def paste_into_frame(xyz_Nx3, remission_N, mos_N, movable_N, objects: list[Paste
   np.minimum.at(obj_img, (orow, ocol), orng)
   obj_img = ndimage.minimum_filter(obj_img, size=3, mode="wrap")
   brow, bcol, brng = _rv_pixels(xyz_Nx3, sensor)
-  keep_bg = ~(brng > obj_img[brow, bcol] + margin)
+  keep_bg = ~(brng > obj_img[brow, bcol] + margin) if shadow else np.ones(brng.shape, bool)
   bg_img = np.full((h, w), np.inf)
   np.minimum.at(bg_img, (brow[keep_bg], bcol[keep_bg]), brng[keep_bg])
   keep_obj = ~(bg_img[orow, ocol] < orng - margin)

@@ -253,9 +253,10 @@ class SemanticKittiSequences:
                                  fr.orig_index_N)
       if objects:
         q_from_ref = np.linalg.inv(s.poses_Sx4x4[s.indices[q]]) @ s.poses_Sx4x4[s.indices[ref_pos]]
+        aug = self.data_cfg.augment
         xyz, rem, mos, mov, ind = augment.paste_into_frame(
-            xyz, rem, mos, mov, objects, q_from_ref, ref_pos - q,
-            self.data_cfg.augment.copy_paste_frame_dt, self.sensor, index_N=ind)
+            xyz, rem, mos, mov, objects, q_from_ref, ref_pos - q, aug.copy_paste_frame_dt, self.sensor,
+            index_N=ind, shadow=bool(aug.paste_shadow), shadow_rv=tuple(aug.paste_shadow_rv))
       frames[q] = (fr, xyz, rem, mos, mov, ind)
 
     F = self.num_past + 1

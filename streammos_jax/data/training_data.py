@@ -14,14 +14,24 @@ import os
 
 import numpy as np
 
-from streammos_jax.data import frame_list, kitti_io
+from streammos_jax.data import frame_list, kitti_io, label_maps
 from streammos_jax.data.dataset import SemanticKittiSequences
+
+@dataclasses.dataclass
+class ValidationSet:
+  """Frames of `root/sequences/<seq>` validated in training under metric names `<prefix>_...`."""
+  prefix: str          # "val" (selects the best checkpoint) | "watch" (reported only)
+  root: str
+  sequences: tuple[str, ...]
+  max_frames: int = -1
+
 
 @dataclasses.dataclass
 class TrainingData:
   train: "SemanticKittiSequences | MixedRuns"
   val: SemanticKittiSequences | None      # None: no validation sequence in the folder
   lines: list[str]                        # one-line reports for the log
+  validation_sets: list[ValidationSet] = dataclasses.field(default_factory=list)
 
 
 class MixedRuns:
@@ -69,8 +79,11 @@ def mix_fraction(config) -> float:
 
 
 def training_roots(config) -> list[str]:
-  """The folders training reads: `data.root`, and `data.mix_root` when a mix is configured."""
-  return [config.data.root] + ([config.data.mix_root] if mix_fraction(config) > 0 else [])
+  """The folders training reads: `data.root`, `data.mix_root` when a mix is configured, and
+  `data.watch_root` when set."""
+  roots = [config.data.root] + ([config.data.mix_root] if mix_fraction(config) > 0 else [])
+  watch = config.data.watch_root
+  return roots + ([watch] if watch and watch not in roots else [])
 
 
 def split_root(config, split: str) -> str:
@@ -112,6 +125,42 @@ def _frame_list_line(config, runs: dict[str, set[int]], ds: SemanticKittiSequenc
           "end on one")
 
 
+def first_moving_frame(ds: SemanticKittiSequences) -> tuple[str, int] | None:
+  """The first labelled frame of `ds` holding a moving point (labels 252-259), or None."""
+  for seq, idx in ds.frames:
+    raw = ds.raw_labels(seq, idx)
+    if raw is not None and (label_maps.mos_lut(raw) == 2).any():
+      return seq, idx
+  return None
+
+
+def _check_split(data, train_seqs: list[str], val_seqs: list[str], val_root: str) -> None:
+  """A held-out validation sequence that is also trained on defeats the split: one line."""
+  same_root = os.path.abspath(val_root) == os.path.abspath(data.root)
+  both = sorted(set(train_seqs) & set(val_seqs)) if same_root else []
+  if both:
+    raise kitti_io.DataError(f"{os.path.join(data.root, 'sequences')}: sequence(s) {', '.join(both)} "
+                             "are in both data.train_sequences and data.val_sequences (a held-out split "
+                             "must not train on its validation scans)")
+
+
+def validation_sets(config, val_root: str, val_seqs: list[str], policy: str) -> tuple[list, list[str]]:
+  """The selection set and the watched set (`data.watch_*`) of in-training validation."""
+  sets, lines = [], []
+  if val_seqs:
+    sets.append(ValidationSet("val", val_root, tuple(val_seqs), int(config.train.val_frames)))
+  watch = config.data.watch_root
+  if watch:
+    seqs, line = present_sequences(watch, config.data.watch_sequences, "watch", policy)
+    lines += [line] if line else []
+    if seqs:
+      sets.append(ValidationSet("watch", watch, tuple(seqs), int(config.train.val_frames)))
+  for s in sets:
+    lines.append(f"validation '{s.prefix}': {s.root} ({', '.join(s.sequences)})"
+                 + (" selects the best checkpoint" if s.prefix == "val" else ", reported only"))
+  return sets, lines
+
+
 def open_training_data(config, stage: int) -> TrainingData:
   """The stage's training runs and validation frames, with what was left out said in `lines`."""
   data = config.data
@@ -121,6 +170,12 @@ def open_training_data(config, stage: int) -> TrainingData:
   lines += [line] if line else []
   runs = frame_list.train_frames(config) if stage == 1 else None
   train = SemanticKittiSequences(data.root, seqs, config, run_frames=runs)
+  if data.require_movers and first_moving_frame(train) is None:
+    n = sum(train.has_labels(*f) for f in train.frames)
+    raise kitti_io.DataError(
+        f"{os.path.join(data.root, 'sequences')}: the training sequences {', '.join(seqs)} hold no moving "
+        f"point in their {n} labelled scans (labels 252-259): nothing to learn motion from (add "
+        "sequences with movers, or set data.require_movers=False to train on copy-paste alone)")
   if runs is not None:
     lines.append(_frame_list_line(config, runs, train))
     if train.num_train_samples == 0:
@@ -138,6 +193,7 @@ def open_training_data(config, stage: int) -> TrainingData:
     train = mixed
   val_root = split_root(config, "val")
   val_seqs, line = present_sequences(val_root, data.val_sequences, "val", policy)
+  _check_split(data, seqs, val_seqs, val_root)
   val = None
   if val_seqs:
     val = SemanticKittiSequences(val_root, val_seqs, _with_root(config, val_root))
@@ -145,4 +201,14 @@ def open_training_data(config, stage: int) -> TrainingData:
     line = (line or f"{val_root}: no data.val_sequences") + (
         "; in-training validation is skipped and the latest checkpoint is the one used")
   lines += [line] if line else []
-  return TrainingData(train, val, lines)
+  sets, set_lines = validation_sets(config, val_root, val_seqs, policy)
+  train_bank_check(train, config)
+  return TrainingData(train, val, lines + set_lines, sets)
+
+
+def train_bank_check(train, config) -> None:
+  """An instance bank folder (`data.augment.instance_bank`) is read now: a bad one stops here, in
+  one line, before any step."""
+  if config.data.augment.instance_bank and config.data.augment.copy_paste_max > 0:
+    primary = train.primary if isinstance(train, MixedRuns) else train
+    primary.object_bank   # builds (and checks) the bank once

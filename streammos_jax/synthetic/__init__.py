@@ -3,7 +3,7 @@
     python -m streammos_jax.synthetic --out data/synthetic --preset small
 
 `generate(out, preset, seed)` is the library entry point; presets: small, hdl64, livox and
-kitti (KITTI's HDL-64E on KITTI-like residential, city and highway scenes, `kitti_sim.py`).
+kitti (KITTI's HDL-64E on KITTI-like residential, city and highway scenes, `kitti/sim.py`).
 `python -m streammos_jax.synthetic.realism` compares simulated with real scans.
 """
 from streammos_jax.synthetic.simulate import DATASETS, PRESETS, generate, kitti_calib

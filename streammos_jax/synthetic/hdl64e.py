@@ -26,7 +26,8 @@ Returns: range noise (Gaussian plus per-material roughness); a return is lost wi
 plus a detection model (dark, far and grazing surfaces return too little light, `p50`);
 remission = albedo x texture x range/incidence fall-off minus a floor, quantised to 0.01, and
 3 % of returns read 0 whatever they hit, so that far and dark returns read 0 as in KITTI (8 %
-zeros overall: 4-6 % within 30 m, 18 % at 30-40 m, 45 % at 40-50 m). SemanticKITTI leaves most
+zeros overall: 4-6 % within 30 m, 18 % at 30-40 m, 45 % at 40-50 m); persons and cyclists read 0
+on a further share that grows with range (`KittiWorld.part_zero_rate`). SemanticKITTI leaves most
 sparse far points unlabelled; so does the simulator (label 0 with probability (r - 45) / 30,
 at most 0.7).
 """
@@ -90,13 +91,15 @@ def directions(columns: int, phase: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def remission(albedo: np.ndarray, cos_inc: np.ndarray, r: np.ndarray, sp: SensorSpec,
-              rng: np.random.Generator) -> np.ndarray:
+              rng: np.random.Generator, zero_p: np.ndarray | float | None = None) -> np.ndarray:
   """Measured remission: falls off with range, faster at grazing incidence; floor and 0.01
-  quantisation make far, dark and grazing returns read 0."""
+  quantisation make far, dark and grazing returns read 0, and so does a share zero_p of the
+  returns (default: the sensor's zero_rate)."""
   r_eff = r / (0.35 + 0.65 * np.sqrt(np.clip(cos_inc, 0.0, 1.0)))
   fall = 1.0 / (1.0 + (r_eff / sp.rem_range) ** 6)
   rem = albedo * fall - sp.rem_floor + rng.normal(0.0, 0.01, albedo.size)
-  rem = np.where(rng.random(albedo.size) < sp.zero_rate, 0.0, rem)
+  zero_p = sp.zero_rate if zero_p is None else zero_p
+  rem = np.where(rng.random(albedo.size) < zero_p, 0.0, rem)
   return np.round(np.clip(rem, 0.0, 1.0), 2)
 
 
@@ -194,7 +197,7 @@ def simulate_frame(world, poses: np.ndarray, t: int, sp: SensorSpec,
   cos_inc = np.abs(np.einsum("ij,ij->i", dw, normal[idx]))
   r = t_hit[idx]
   det = detected(alb, cos_inc, r, sp, rng, base_drop)
-  rem = remission(alb, cos_inc, r, sp, rng)
+  rem = remission(alb, cos_inc, r, sp, rng, sp.zero_rate + world.part_zero_rate(sem, r))
   noise = rng.normal(0.0, 1.0, idx.size) * np.hypot(sp.range_noise + 0.0004 * r, rough)
   pw = xyz[idx] + dw * noise[:, None] - ref[:3, 3]
   rr = ref[:3, :3]

@@ -3,7 +3,7 @@
 Each model is a list of `Part` rows in the object's local frame (x forward, y left, z up from
 the ground under its centre). Cars have a body, a glass cabin that loses or passes returns, an
 interior, a roof and four dark wheels; persons have legs, arms, torso and head, with gait offsets
-(`swing`) that `kitti_world` animates from the distance walked; cyclists pedal.
+(`swing`) that `kitti.world` animates from the distance walked; cyclists pedal.
 Sizes are drawn per object (KITTI-like ranges), so parked and driving cars share one generator.
 """
 from __future__ import annotations
@@ -115,21 +115,26 @@ def vehicle(rng: np.random.Generator, kind: int) -> tuple[list[Part], float, flo
 
 
 def person(rng: np.random.Generator) -> tuple[list[Part], float, float]:
-  """Legs (shank and thigh), arms, torso and head; legs and arms swing in opposite phase."""
-  h = rng.uniform(1.5, 1.95)
-  sw = rng.uniform(0.17, 0.23)
-  a = float(rng.uniform(0.25, 0.6))
+  """Legs (shank and thigh), arms, torso and head; legs and arms swing in opposite phase.
+
+  Clothed proportions (0.61-0.73 m across the arms, torso 0.28 m deep, thighs 0.18 m) and
+  clothing albedo as measured on the real KITTI pedestrians of kitti-instances at equal range
+  (`realism.instances`: about 0.6 m wide at 20-30 m, remission ~0.4 within 20 m); 1.58-1.95 m
+  tall (mean 1.76 m, KITTI's mean pedestrian box height)."""
+  h = rng.uniform(1.58, 1.95)
+  sw = rng.uniform(0.19, 0.25)
+  a = float(rng.uniform(0.23, 0.56))
   stride = 0.25 * h
   parts = []
   for s, ph in ((1.0, 0.0), (-1.0, np.pi)):
-    parts.append(Part("cyl", (0.0, s * 0.09, 0.0, 0.27 * h, 0.065), a, swing=(stride, 0.0, ph)))
-    parts.append(Part("cyl", (0.0, s * 0.09, 0.27 * h, 0.49 * h, 0.08), a,
+    parts.append(Part("cyl", (0.0, s * 0.1, 0.0, 0.27 * h, 0.075), a, swing=(stride, 0.0, ph)))
+    parts.append(Part("cyl", (0.0, s * 0.1, 0.27 * h, 0.49 * h, 0.09), a,
                       swing=(0.5 * stride, 0.0, ph)))
-    parts.append(Part("cyl", (0.0, s * (sw + 0.05), 0.47 * h, 0.81 * h, 0.045), a,
+    parts.append(Part("cyl", (0.0, s * (sw + 0.06), 0.47 * h, 0.81 * h, 0.055), a,
                       swing=(0.4 * stride, 0.0, ph + np.pi)))
-  parts.append(_box(0.0, 0.0, 0.48 * h, 0.83 * h, 0.12, sw, a))
+  parts.append(_box(0.0, 0.0, 0.48 * h, 0.83 * h, 0.14, sw, a))
   r = 0.055 * h
-  parts.append(Part("ell", (0.02, 0.0, 0.92 * h, r, r, 1.15 * r), float(rng.uniform(0.25, 0.55))))
+  parts.append(Part("ell", (0.02, 0.0, 0.92 * h, r, r, 1.15 * r), float(rng.uniform(0.23, 0.52))))
   return parts, 0.5, 2 * sw
 
 
@@ -171,7 +176,7 @@ def bicycle(rng: np.random.Generator) -> tuple[list[Part], float, float]:
 def place(builder: PartBuilder, parts: list[Part], sem: int, inst: int, x: float,
           y: float, z: float, yaw: float, agent: int = -1) -> None:
   """Adds a thing's parts: in world coordinates at (x, y, z, yaw) when static (agent < 0),
-  else in the local frame for `kitti_world` to move."""
+  else in the local frame for `kitti.world` to move."""
   c, s = np.cos(yaw), np.sin(yaw)
   for pt in parts:
     g = list(pt.geom)

@@ -2,7 +2,7 @@
 sequence writer `write_frames` for every preset.
 
 Two worlds implement it: `world.World` (small, hdl64, livox presets: the procedural street) and
-`kitti_world.KittiWorld` (kitti preset: residential, city and highway scenes). Per frame a world
+`kitti.world.KittiWorld` (kitti preset: residential, city and highway scenes). Per frame a world
 gives its primitive tables in cast order (static, then agents placed at frame t with moving ids
 where they move) and the ground the caster intersects; its ground labels are read by the
 sensor's return model (`World.ground_class`: id and remission; `KittiWorld.ground_material`: id,

@@ -20,9 +20,10 @@ from typing import Iterator
 import numpy as np
 
 from streammos_jax.data import kitti_io
-from streammos_jax.synthetic import kitti_sim, raycast, scene
+from streammos_jax.synthetic import raycast, scene
 from streammos_jax.synthetic import sensor as sensor_lib
 from streammos_jax.synthetic import world as world_lib
+from streammos_jax.synthetic.kitti import sim as kitti_sim
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,7 +43,7 @@ DATASETS = {
     # configs/small.py: train 00-03, val 04, test 05.
     "small": DatasetPreset("small", {**_seqs(range(4), "train", 100), **_seqs([4], "val", 100),
                                      **_seqs([5], "test", 100)}),
-    # small's sensor and sequences in the "memory" world (memory_movers.py): more slow,
+    # small's sensor and sequences in the "memory" world (memory/movers.py): more slow,
     # stop-and-go and briefly occluded movers; configs point data.root at data/synthetic_memory.
     "small_memory": DatasetPreset("small", {**_seqs(range(4), "train", 100),
                                             **_seqs([4], "val", 100),
@@ -54,7 +55,7 @@ DATASETS = {
     # Sipailou-style: 5 train, 1 val, 2 test sequences.
     "livox": DatasetPreset("livox", {**_seqs(range(5), "train", 50), **_seqs([5], "val", 50),
                                      **_seqs([6, 7], "test", 50)}),
-    # KITTI's HDL-64E on KITTI-like scenes (kitti_sim.py); ids apart from the real 00-10.
+    # KITTI's HDL-64E on KITTI-like scenes (kitti/sim.py); ids apart from the real 00-10.
     "kitti": DatasetPreset("kitti", {**_seqs(range(11, 20), "train", 50),
                                      **_seqs([20], "val", 50), **_seqs([21], "test", 50)}),
 }

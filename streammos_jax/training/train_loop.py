@@ -12,16 +12,13 @@ from tqdm import tqdm
 
 from streammos_jax.checkpoint import store as ckpt_lib
 from streammos_jax.config import resolve_folders, stage_config, validate
-from streammos_jax.data.frames import kitti_frames
-from streammos_jax.data.label_maps import movable_lut
 from streammos_jax.data.loader import TrainLoader
 from streammos_jax.data.training_data import open_training_data
 from streammos_jax.errors import TrainingError
-from streammos_jax.evaluation.metric import confusion, moving_iou
-from streammos_jax.segment import Segmenter
 from streammos_jax.synthetic.simulate import ensure_generated
 from streammos_jax.training import optim
 from streammos_jax.training.logging_utils import MetricWriter
+from streammos_jax.training.validation import Validator, collapse_warning, selection_metric, validation_at
 from streammos_jax.training.train_step import create_state, data_mesh, jit_train_step, make_train_step, put_batch
 from streammos_jax.training.warm_start import WarmStartError, merge_leaves, warm_start
 from streammos_jax.xla_options import compiler_options
@@ -51,24 +48,6 @@ def load_stage1_into(state, workdir: str):
   params = merge_leaves(jax.device_get(state.params), raw["params"], mismatch)
   batch_stats = merge_leaves(jax.device_get(state.batch_stats), raw.get("batch_stats", {}), mismatch)
   return state.replace(params=params, batch_stats=batch_stats), step_dir
-
-
-def validation_iou(config, params, batch_stats, frames) -> dict[str, float]:
-  """Moving IoU of the raw network on the validation frames (streamed, memory carried, no TTA),
-  and with head 2 the IoU of its movable class against the movable labels (what stage 2 selects on)."""
-  seg = Segmenter(config, {"params": params, "batch_stats": batch_stats}, tta=False, variants=("raw",))
-  conf = np.zeros((3, 3), np.int64)
-  conf_movable = np.zeros((3, 3), np.int64)
-  for frame, labels in seg.stream(frames):
-    if frame.labels_N is not None:
-      conf += confusion(labels["raw"].astype(np.int32), frame.truth_N)
-      movable = seg.last.prediction.movable_N
-      if movable is not None:
-        conf_movable += confusion(movable, movable_lut(frame.labels_N))
-  out = {"val_moving_iou": float(moving_iou(conf))}
-  if config.model.head2:
-    out["val_movable_iou"] = float(moving_iou(conf_movable))  # class 2 = movable
-  return out
 
 
 def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
@@ -115,12 +94,30 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
   loader = TrainLoader(train_ds, config.train.batch_size, seed=config.seed, start_step=start_step,
                        num_workers=config.data.num_workers, prefetch=config.data.prefetch,
                        **epoch_kw)
-  best_iou, last_iou = -1.0, None
+  validator = Validator(config, data.validation_sets)
+  metric = selection_metric(stage)
+  best_iou, best_step, last_iou, start_val, last_val = -1.0, None, None, None, None
+
+  def validate_now(at_step: int) -> dict:
+    val = validator(state.params, state.batch_stats)
+    writer.write(at_step, val)
+    bar.write(f"step {at_step}: " + ", ".join(f"{k} {100 * v:.2f}" for k, v in val.items()))
+    return val
+
   bar = tqdm(total=total_steps, initial=start_step, disable=not progress, desc=f"stage {stage}",
              dynamic_ncols=True)
   t0, samples, step = time.time(), 0, start_step
   metrics = None
   try:
+    fine_tune = stage == 2 or bool(config.train.init_from)
+    if validator and fine_tune and start_step == 0 and config.train.validate_start:
+      # The starting model: the collapse check's reference, and itself a candidate checkpoint.
+      start_val = validate_now(0)
+      best_iou, best_step = start_val.get(metric, -1.0), 0
+      ckpts.save(state, {"step": 0, "stage": stage, "epoch": 0.0, "config_name": config.name},
+                 val_iou=start_val.get(metric))
+    elif start_step > 0:
+      start_val = validation_at(writer.path, 0)   # a resumed fine-tune: its step-0 validation, if any
     batches = iter(loader)
     while step < total_steps:
       batch = put_batch(next(batches), mesh)
@@ -141,25 +138,29 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
         host["data_wait_s"] = loader.wait_seconds
         writer.write(step, host)
         bar.set_postfix(loss=f"{float(host['loss']):.3f}", sps=f"{host['samples_per_s']:.2f}")
-      val_due = val_ds is not None and (
-          (epoch_end and (step // steps_per_epoch) % config.train.eval_every_epochs == 0) or is_last)
+      every = int(config.train.eval_every_steps)
+      val_due = bool(validator) and (
+          (epoch_end and (step // steps_per_epoch) % config.train.eval_every_epochs == 0) or is_last
+          or (every > 0 and step % every == 0))
       if val_due:
-        val = validation_iou(config, state.params, state.batch_stats,
-                             kitti_frames(val_ds.root, val_ds.sequences, config.train.val_frames))
-        writer.write(step, val)
-        last_iou = val["val_movable_iou" if stage == 2 else "val_moving_iou"]
-        bar.write(f"step {step}: " + ", ".join(f"{k} {100 * v:.2f}" for k, v in val.items()))
-        best_iou = max(best_iou, last_iou)
+        last_val = validate_now(step)
+        last_iou = last_val[metric]
+        if last_iou > best_iou:
+          best_iou, best_step = last_iou, step
       if val_due or is_last or step % config.train.checkpoint_every == 0:
         ckpts.save(state, {"step": step, "stage": stage, "epoch": step / steps_per_epoch,
                            "config_name": config.name}, val_iou=last_iou if val_due else None)
+    warning = collapse_warning(start_val, last_val, float(config.train.collapse_ratio), step, best_step)
+    if warning:
+      bar.write(warning)
   finally:
     bar.close()
     loader.close()
     writer.close()
     ckpts.close()
-  return {"stage": stage, "steps": step, "val_metric": "val_movable_iou" if stage == 2 else "val_moving_iou",
-          "val_iou": last_iou, "best_val_iou": best_iou,
+  return {"stage": stage, "steps": step, "val_metric": metric,
+          "val_iou": last_iou, "best_val_iou": best_iou, "best_step": best_step,
+          "start_val": start_val, "final_val": last_val, "warning": warning,
           "wall_s": time.time() - t0, "data_wait_s": loader.wait_seconds,
           # the process's peak RSS so far (Linux KiB): an upper bound on this stage's own peak
           "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,

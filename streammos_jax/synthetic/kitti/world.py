@@ -1,12 +1,13 @@
-"""World of the `kitti` preset: a `kitti_scene` plus traffic, animated per frame.
+"""World of the `kitti` preset: a `kitti.scene` plus traffic, animated per frame.
 
-Traffic (all vehicles follow the Intelligent Driver Model of `world._idm`, so they queue, stop
-at lights and never overlap): cars, vans, trucks, buses and motorcyclists in the main road's
-lanes (some slow movers, stop-and-go holds), cyclists at the road edge, cross traffic at
-intersections, pedestrians on the walkways (standing, pausing, walking with a leg and arm gait),
-a few crossing the road; parked vehicles on the road edge, in parking lanes and in driveways.
-The ego drives one lane at 0-15 m/s (it may stand, or stop and go), the LiDAR is mounted
-1.73 +- 0.04 m above the ground with a small tilt, and the body pitches when it brakes.
+Traffic (all vehicles follow the Intelligent Driver Model of `world.motion.idm`, so they queue,
+stop at lights and never overlap): cars, vans, trucks, buses and motorcyclists in the main
+road's lanes (some slow movers, stop-and-go holds), cyclists at the road edge, cross traffic at
+intersections, pedestrians on the walkways (standing, pausing, walking with a leg and arm gait;
+on a raised sidewalk they stand on its slab), a few crossing the road; parked vehicles on the
+road edge, in parking lanes and in driveways. The ego drives one lane at 0-15 m/s (it may stand,
+or stop and go), the LiDAR is mounted 1.73 +- 0.04 m above the ground with a small tilt, and
+the body pitches when it brakes.
 
 Moving rule as in `world`: a thing moves in frame t when its speed is at least 0.5 m/s.
 """
@@ -16,17 +17,26 @@ import dataclasses
 
 import numpy as np
 
-from streammos_jax.synthetic import classes, kitti_traffic, objects
-from streammos_jax.synthetic import world as world_lib
-from streammos_jax.synthetic.classes import TERRAIN, VEGETATION
-from streammos_jax.synthetic.kitti_ground import TabulatedGround
-from streammos_jax.synthetic.kitti_scene import Scene, build_scene
-
-DT = world_lib.DT
-MOVING_SPEED = world_lib.MOVING_SPEED
+from streammos_jax.synthetic import classes, objects
+from streammos_jax.synthetic.classes import SIDEWALK, TERRAIN, VEGETATION
+from streammos_jax.synthetic.kitti import traffic as kitti_traffic
+from streammos_jax.synthetic.kitti.ground import TabulatedGround
+from streammos_jax.synthetic.kitti.scene import Scene, build_scene
+from streammos_jax.synthetic.primitives import Parts
+from streammos_jax.synthetic.scene import DT
+from streammos_jax.synthetic.world.layout import MOVING_SPEED, Lane, path_frame
+from streammos_jax.synthetic.world.motion import idm
 _MOVING = classes.moving_lut()
 _ROUGH = np.zeros(260)
 _ROUGH[[VEGETATION, TERRAIN]] = 0.03
+# Persons and cyclists (textile, hair, skin, bicycle frames) read remission 0 on a share of their
+# returns that grows with range: +1.1 % per m beyond 11 m, at most +50 % (on top of the sensor's
+# zero_rate). Fitted to the real KITTI pedestrians and cyclists of kitti-instances (1 % zeros at
+# 9 m, 16 % at 20-30 m, 28 % at 34 m, 54 % at 55 m; `realism.instances`).
+_ZERO_SLOPE = np.zeros(260)
+_ZERO_SLOPE[[classes.PERSON, classes.BICYCLIST, classes.MOVING_ID[classes.PERSON],
+             classes.MOVING_ID[classes.BICYCLIST]]] = 0.011
+ZERO_START, ZERO_MAX = 11.0, 0.5
 
 @dataclasses.dataclass
 class Track:
@@ -60,7 +70,12 @@ class KittiWorld:
     return self.scene.gmap.material(x, y)
 
   def part_roughness(self, sem):
+    """Range-noise roughness (m) of things' returns by semantic id."""
     return _ROUGH[np.clip(sem, 0, 259)]
+
+  def part_zero_rate(self, sem, r):
+    """Extra share of returns at range r (m) that read remission 0, by semantic id."""
+    return np.clip(_ZERO_SLOPE[np.clip(sem, 0, 259)] * (r - ZERO_START), 0.0, ZERO_MAX)
 
   def tables(self, t: int) -> list:
     """Static then frame-t agent tables (`scene.SceneModel`)."""
@@ -105,25 +120,34 @@ class KittiWorld:
     h, pitch0, roll = self.mount
     poses = np.tile(np.eye(4), (T, 1, 1))
     for t in range(T):
-      f = np.array([np.cos(yaw[t]), np.sin(yaw[t]), 0.0])
-      f[2] = gx[t] * f[0] + gy[t] * f[1]
-      f /= np.linalg.norm(f)
-      n = np.array([-gx[t], -gy[t], 1.0])
-      n /= np.linalg.norm(n)
-      left = np.cross(n, f)
-      left /= np.linalg.norm(left)
-      up = np.cross(f, left)
       pitch = pitch0 + np.deg2rad(0.3) * np.clip(acc[t], -4.0, 4.0)
       cp, sp, cr, sr = np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
       ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
       rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-      poses[t, :3, :3] = np.stack([f, left, up], axis=1) @ ry @ rx
+      poses[t, :3, :3] = path_frame(yaw[t], gx[t], gy[t]) @ ry @ rx
       z = self.ground.height(np.array([xy[t, 0]]), np.array([xy[t, 1]]))[0]
       poses[t, :3, 3] = (xy[t, 0], xy[t, 1], z + h)
     return poses
 
 
 EGO_MODES = ("cruise", "stop_and_go", "standing")
+
+
+def stand_on_slabs(boxes: Parts, xy: np.ndarray, z: np.ndarray) -> np.ndarray:
+  """Heights [...] that pedestrians at xy [..., 2] stand at: the top of the raised sidewalk slab
+  (a `SIDEWALK` box of `kitti.props.Props.sidewalk`) under them, else the ground height z."""
+  slab = boxes.p[boxes.sem == SIDEWALK]
+  if not len(slab) or not xy.size:
+    return z
+  flat, zf = xy.reshape(-1, 2), z.reshape(-1).copy()
+  c, s = np.cos(slab[:, 6]), np.sin(slab[:, 6])
+  for k in range(0, len(flat), 4096):
+    dx = flat[k:k + 4096, None, 0] - slab[None, :, 0]
+    dy = flat[k:k + 4096, None, 1] - slab[None, :, 1]
+    inside = ((np.abs(c * dx + s * dy) <= slab[:, 3]) & (np.abs(-s * dx + c * dy) <= slab[:, 4]))
+    top = np.where(inside, slab[:, 2] + slab[:, 5], -np.inf).max(axis=1)
+    zf[k:k + 4096] = np.maximum(zf[k:k + 4096], top)
+  return zf.reshape(z.shape)
 
 
 def build_kitti_world(rng: np.random.Generator, frames: int, warmup: int = 30,
@@ -148,7 +172,7 @@ def build_kitti_world(rng: np.random.Generator, frames: int, warmup: int = 30,
   ego = -1
   d_ego = scene.lanes[plus[ego_lane]][0]
   for li, (d, sign) in enumerate(scene.lanes):
-    lane = ag.lane(world_lib.Lane("main", d=d, sign=sign))
+    lane = ag.lane(Lane("main", d=d, sign=sign))
     lo, hi = (x_lo, x_hi) if sign > 0 else (-x_hi, -x_lo)
     is_ego = li == plus[ego_lane]
     # Lanes right beside the ego's carry half the traffic: a passing car 3-4 m away returns as
@@ -188,7 +212,7 @@ def build_kitti_world(rng: np.random.Generator, frames: int, warmup: int = 30,
       ds = [s.bike_d for s in scene.stretches[si] if np.isfinite(s.bike_d)]
       if not ds:
         continue
-      lane = ag.lane(world_lib.Lane("main", d=-sign * float(np.median(ds)), sign=sign))
+      lane = ag.lane(Lane("main", d=-sign * float(np.median(ds)), sign=sign))
       lo, hi = (x_lo, x_hi) if sign > 0 else (-x_hi, -x_lo)
       u = lo + rng.uniform(0.0, 60.0)
       while u < hi:
@@ -240,9 +264,8 @@ def _simulate(rng, scene, ag: kitti_traffic.Agents, n_veh, ego, stop_u, frames,
     r = np.mod(k * dt + light[:, 2], light[:, 0]) < light[:, 1]
     return (always | r[None, :])[veh]
 
-  vu, _ = world_lib._idm(u0[veh], v0[veh] * rng.uniform(0.3, 1.0, n_veh), v0[veh], length[veh],
-                         leader[veh], np.maximum(amax[veh], 0.1), stops[veh], red, hold[veh],
-                         n_steps, dt)
+  vu, _ = idm(u0[veh], v0[veh] * rng.uniform(0.3, 1.0, n_veh), v0[veh], length[veh],
+              leader[veh], np.maximum(amax[veh], 0.1), stops[veh], red, hold[veh], n_steps, dt)
   U = np.zeros((n_steps + 1, A))
   U[:, veh] = vu
   tt = np.arange(n_steps + 1) * dt
@@ -258,6 +281,9 @@ def _simulate(rng, scene, ag: kitti_traffic.Agents, n_veh, ego, stop_u, frames,
     x, y, w = ag.lanes[li].pose(scene.road, U[:, ids])
     xy[:, ids, 0], xy[:, ids, 1], yaw[:, ids] = x, y, w
   z = scene.ground.height(xy[..., 0], xy[..., 1])
+  static = scene.builder.build()
+  walkers = np.array([r["kind"] == "ped" for r in rows], bool)
+  z[:, walkers] = stand_on_slabs(static["box"], xy[:, walkers], z[:, walkers])
   disp = np.linalg.norm(np.diff(xy, axis=0), axis=-1) / DT
   speed = np.concatenate([disp[:1], disp], axis=0) if frames > 1 else np.zeros((1, A))
   dist = U - U[:1]
@@ -271,7 +297,6 @@ def _simulate(rng, scene, ag: kitti_traffic.Agents, n_veh, ego, stop_u, frames,
     pr.agent[:] = remap[pr.agent]
   track = Track(sem[others], xy[:, others], z[:, others], yaw[:, others], speed[:, others],
                 phase[:, others], gait[:, others])
-  static = scene.builder.build()
   mount = np.array([1.73 + rng.uniform(-0.04, 0.04), np.deg2rad(rng.normal(0.0, 0.2)),
                     np.deg2rad(rng.normal(0.0, 0.2))])
   ex, ey = xy[:, ego, 0], xy[:, ego, 1]

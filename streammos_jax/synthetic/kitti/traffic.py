@@ -1,4 +1,4 @@
-"""Traffic of the `kitti` preset: who drives, parks and walks where (`kitti_world` animates it).
+"""Traffic of the `kitti` preset: who drives, parks and walks where (`kitti.world` animates it).
 
 Vehicles (cars, vans, trucks, buses, motorcyclists) and cyclists are IDM agents in lanes;
 pedestrians walk at their own pace with pauses; parked vehicles are static props with
@@ -9,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 
 from streammos_jax.synthetic import classes, objects
-from streammos_jax.synthetic import world as world_lib
-from streammos_jax.synthetic.kitti_scene import Scene
+from streammos_jax.synthetic.kitti.scene import Scene
 from streammos_jax.synthetic.primitives import PartBuilder
+from streammos_jax.synthetic.world.layout import Lane
 
 # Per scene: vehicle spacing (m) per lane, their desired speeds (m/s), ego speeds, pedestrian
 # spacing on walkways (m), cyclist spacing (m).
@@ -31,7 +31,7 @@ class Agents:
     self.rng, self.rows, self.lanes, self.b = rng, [], [], PartBuilder()
     self.inst = 0
 
-  def lane(self, lane: world_lib.Lane) -> int:
+  def lane(self, lane: Lane) -> int:
     self.lanes.append(lane)
     return len(self.lanes) - 1
 
@@ -124,7 +124,7 @@ def cross_traffic(rng, scene: Scene, ag: Agents, t_total: float, stop_u: list) -
         right = np.array([dvec[1], -dvec[0]])
         start = length_cross if inbound else gmap.road_half + 2.0
         origin = cxy + side * n_vec * start + right * 1.7
-        lane = ag.lane(world_lib.Lane("straight", origin=tuple(origin), direction=tuple(dvec)))
+        lane = ag.lane(Lane("straight", origin=tuple(origin), direction=tuple(dvec)))
         u = rng.uniform(0.0, 15.0)
         while u < length_cross - gmap.road_half - 6.0:
           parts, length, _ = objects.car(rng)
@@ -145,7 +145,7 @@ def pedestrians(rng, scene: Scene, ag: Agents, spacing, density, t_total) -> Non
       if not np.isfinite(st.walk[0]) or st.walk[1] <= st.walk[0]:
         continue
       sign = 1.0 if rng.random() < 0.5 else -1.0
-      lane = ag.lane(world_lib.Lane("main", d=side * rng.uniform(*st.walk), sign=sign))
+      lane = ag.lane(Lane("main", d=side * rng.uniform(*st.walk), sign=sign))
       lo, hi = (st.x0, st.x1) if sign > 0 else (-st.x1, -st.x0)
       u = lo + rng.uniform(0.0, spacing[0])
       while u < hi:
@@ -159,7 +159,7 @@ def pedestrians(rng, scene: Scene, ag: Agents, spacing, density, t_total) -> Non
     n_vec = np.array([-np.sin(th), np.cos(th)])
     s = 1.0 if rng.random() < 0.5 else -1.0
     origin = np.array(road.to_world(x, -s * (scene.gmap.road_half + 3.0)))
-    lane = ag.lane(world_lib.Lane("straight", origin=tuple(origin), direction=tuple(s * n_vec)))
+    lane = ag.lane(Lane("straight", origin=tuple(origin), direction=tuple(s * n_vec)))
     parts, _, _ = objects.person(rng)
     ag.add(classes.PERSON, lane, -rng.uniform(0.0, 8.0), rng.uniform(0.7, 1.5), 0.5, 0.0,
            ag.hold(0.5, t_total), "ped", parts)

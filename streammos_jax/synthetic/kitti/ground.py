@@ -1,7 +1,7 @@
 """Ground of the `kitti` preset: height field with embankments, and per-band ground classes.
 
-The road centre line is `world.Road` (x along, lateral d left of +x positive). Each side of the
-road is a list of stretches along x; a stretch holds bands outward from the centre line
+The road centre line is `world.layout.Road` (x along, lateral d left of +x positive). Each
+side of the road is a list of stretches along x; a stretch holds bands outward from the centre line
 (road, parking, other-ground, sidewalk, terrain, ...); beyond the last band comes the side's
 far class. Cross streets at `crossings` turn the ground beside the main road into road.
 The height field adds, beyond each side's `edge`, a smooth embankment or ditch
@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 
-from streammos_jax.synthetic import world as world_lib
+from streammos_jax.synthetic.world.layout import Ground, Road
 from streammos_jax.synthetic.classes import OTHER_GROUND, PARKING, ROAD, SIDEWALK, TERRAIN
 
 
@@ -32,8 +32,8 @@ MAX_BANDS = 8
 @dataclasses.dataclass
 class KittiGround:
   """h(x, y) = base grades + per-side embankment beyond |d| = edge[side] (side 0: d < 0)."""
-  base: world_lib.Ground
-  road: world_lib.Road
+  base: Ground
+  road: Road
   edge: np.ndarray          # [2]
   slope: np.ndarray         # [2]
   width: float = 2.5
@@ -96,7 +96,7 @@ class Bands:
 @dataclasses.dataclass
 class GroundMap:
   """Ground classes, albedo and roughness over the whole scene."""
-  road: world_lib.Road
+  road: Road
   sides: tuple                # (Bands for d < 0, Bands for d > 0)
   road_half: float            # outer edge of the main road's driving surface (|d|)
   median: float               # inner edge (highway median half width, else 0)

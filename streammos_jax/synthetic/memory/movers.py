@@ -1,4 +1,5 @@
-"""The street world's "memory" mover profile (`world.build_world(..., movers="memory")`).
+"""The street world's "memory" mover profile (`world.build_world(..., movers="memory")`, hooked
+in by `world.movers.MemoryMovers`).
 
 It adds to the default world what a feature memory is for, all in a street setting:
 

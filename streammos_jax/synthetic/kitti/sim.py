@@ -13,8 +13,9 @@ from typing import Iterator
 
 import numpy as np
 
-from streammos_jax.synthetic import hdl64e, kitti_world, scene
+from streammos_jax.synthetic import hdl64e, scene
 from streammos_jax.synthetic import sensor as sensor_lib
+from streammos_jax.synthetic.kitti import world as kitti_world
 
 SENSOR = sensor_lib.SENSORS["kitti"]
 SCENE_OF = {"11": "residential", "12": "city", "13": "highway", "14": "residential",

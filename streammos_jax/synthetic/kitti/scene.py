@@ -16,12 +16,13 @@ import dataclasses
 
 import numpy as np
 
-from streammos_jax.synthetic import objects, world as world_lib
+from streammos_jax.synthetic import objects
 from streammos_jax.synthetic.classes import (BICYCLE, OTHER_GROUND, PARKING, ROAD, SIDEWALK,
                                              TERRAIN)
-from streammos_jax.synthetic.kitti_ground import Bands, GroundMap, KittiGround
-from streammos_jax.synthetic.kitti_props import Props
+from streammos_jax.synthetic.kitti.ground import Bands, GroundMap, KittiGround
+from streammos_jax.synthetic.kitti.props import Props
 from streammos_jax.synthetic.primitives import PartBuilder
+from streammos_jax.synthetic.world.layout import Ground, Road
 
 SCENES = ("residential", "city", "highway")
 SCENE_P = (0.45, 0.35, 0.20)
@@ -40,7 +41,7 @@ class Stretch:
 @dataclasses.dataclass
 class Scene:
   kind: str
-  road: world_lib.Road
+  road: Road
   ground: KittiGround
   gmap: GroundMap
   builder: PartBuilder
@@ -108,9 +109,9 @@ def build_scene(rng: np.random.Generator, x_lo: float, x_hi: float,
                 kind: str | None = None) -> Scene:
   """Draws a scene over road x in [x_lo, x_hi]: ground, ground classes and static props."""
   kind = kind or str(rng.choice(SCENES, p=SCENE_P))
-  base = world_lib.Ground.random(rng)
+  base = Ground.random(rng)
   base.amp *= 0.4
-  road = world_lib.Road(amp=rng.uniform(0.0, 8.0), wavelength=rng.uniform(350.0, 700.0),
+  road = Road(amp=rng.uniform(0.0, 8.0), wavelength=rng.uniform(350.0, 700.0),
                         phase=rng.uniform(0, 2 * np.pi))
   if kind == "highway":
     n = 2 if rng.random() < 0.8 else 3

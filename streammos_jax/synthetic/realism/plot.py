@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from streammos_jax.synthetic import realism_stats as rs
+from streammos_jax.synthetic.realism import stats as rs
 
 
 def _norm(h):

@@ -9,7 +9,7 @@ Statistics and distances (W1: Wasserstein-1 between the two normalised histogram
 in the statistic's unit; TV: total variation between normalised vectors, 0..1):
 
 - points per scan (W1, points); points per ring (TV over the 64 mean ring counts; rings from the
-  scan order, see `realism_stats.rings_from_order`); range (W1, m); remission (W1);
+  scan order, see `realism.stats.rings_from_order`); range (W1, m); remission (W1);
   elevation seen from the LiDAR origin (W1, deg);
 - labelled scans only: class fractions (TV over SemanticKITTI ids), moving points per scan
   (W1, percentage points), range of moving points (W1, m);
@@ -30,7 +30,7 @@ import numpy as np
 
 from streammos_jax.data import kitti_io, label_maps
 from streammos_jax.synthetic import classes as C
-from streammos_jax.synthetic import realism_stats as rs
+from streammos_jax.synthetic.realism import stats as rs
 
 GROUPS = (("road", (C.ROAD, C.LANE_MARKING)),
           *((C.NAMES[c], (c,)) for c in (C.PARKING, C.SIDEWALK, C.OTHER_GROUND, C.BUILDING,
@@ -176,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     doc["groups"] = {"real": group_fractions(real), "sim": group_fractions(sim)}
   with open(os.path.join(args.out, "realism.json"), "w") as f:
     json.dump(_jsonable(doc), f, indent=1)
-  from streammos_jax.synthetic import realism_plot
+  from streammos_jax.synthetic.realism import plot as realism_plot
   realism_plot.plot(real, sim, rows, os.path.join(args.out, "realism.png"))
   print(f"wrote {args.out}/realism.md, realism.json, realism.png")
   return 0

@@ -12,7 +12,7 @@ world of the small / hdl64 / livox presets, rebuilt from synthetic.json's preset
 over all frames, visible or not); elsewhere (kitti preset, real data) from the instance's point
 centroid in the world frame ("points": an estimate, only over frames where the object is seen).
 
-    python -m streammos_jax.synthetic.memory_stats --root data/synthetic \
+    python -m streammos_jax.synthetic.memory.stats --root data/synthetic \
         --root data/synthetic_memory
 """
 from __future__ import annotations
@@ -192,7 +192,7 @@ def table(results: dict[str, dict[str, dict]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-  ap = argparse.ArgumentParser(prog="python -m streammos_jax.synthetic.memory_stats",
+  ap = argparse.ArgumentParser(prog="python -m streammos_jax.synthetic.memory.stats",
                                description="Slow, stop-and-go and reappearing movers per split.")
   ap.add_argument("--root", action="append", required=True, help="data set root (repeatable)")
   args = ap.parse_args(argv)

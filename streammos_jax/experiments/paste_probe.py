@@ -1,0 +1,171 @@
+"""Does a model tell pasted movers from real ones? Recall on each, on held-out real scans.
+
+    python -m streammos_jax.experiments.paste_probe --checkpoint ckpt_real \\
+        --data-root $STREAMMOS_SHARED/data/semantickitti-train --sequences 01,10 [--json probe.json]
+
+Into every sequence, objects of the instance bank (`--bank`, default the checkpoint config's
+`data.augment.instance_bank`, else $STREAMMOS_SHARED/data/kitti-instances) are pasted, placed in the newest
+scan and drawn into every scan at -v * n * dt, and the model streams the pasted sequence. The
+pastes are the same for every model (PROBE_STYLE: every object moving, |v| ~ U(2, 15) m/s for
+vehicles, U(2, 8) for cyclists, U(1, 3) for persons; the occlusion test in a 64 x 2048 range
+image, an HDL-64E's), so that models trained with other paste settings compare. Four
+ways, each with the same objects and draws: same-range or anywhere placement, with or without
+the shadow (the scene behind an object along the rays). For each: recall of the real moving
+points, recall of the pasted moving points, precision and moving IoU over all points. A network
+that finds pasted movers far more often than real ones, or far more often with a shadow, has
+learned the paste. The sequences must be ones the model did not train on (the held-out split
+of configs/kitti_real.py); real mini is for measuring only and is refused.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+
+import numpy as np
+
+from streammos_jax.evaluation.real_table import MINI_SEQUENCES
+
+WAYS = (("same_range", True), ("same_range", False), ("anywhere", True), ("anywhere", False))
+SHADOW_RV = (64, 2048)
+
+
+def probe_style(placement: str):
+  """The probe's pastes: instance-bank objects, all moving, a kind then an object."""
+  from streammos_jax.data import augment
+  return augment.PasteStyle(max_speed=(15.0, 8.0, 3.0), min_speed=(2.0, 2.0, 1.0), moving_p=1.0,
+                            external_p=1.0, placement=placement)
+
+
+def pasted_sequence(frames: list, objects: list, sensor, dt: float, shadow: bool,
+                    shadow_rv: tuple[int, int]) -> list:
+  """The frames with `objects` (placed in the newest frame) drawn in; pasted points carry
+  instance ids from 1000 (labels moving-car / person / bicyclist or their static classes)."""
+  from streammos_jax.data import augment
+  from streammos_jax.data.frames import Frame
+  ref = frames[-1]
+  out = []
+  for n, fr in enumerate(frames):
+    xyz, rem = fr.points_Nx4[:, :3].astype(np.float64), fr.points_Nx4[:, 3]
+    mos = np.zeros(xyz.shape[0], np.int32)
+    frame_from_ref = np.linalg.inv(fr.pose_4x4) @ ref.pose_4x4
+    tagged = [dataclasses.replace(o, mos=1000 + k) for k, o in enumerate(objects)]   # mos slot: which object
+    xyz2, rem2, tag, _, index = augment.paste_into_frame(
+        xyz, rem, mos, np.zeros_like(mos), tagged, frame_from_ref, len(frames) - 1 - n, dt, sensor,
+        shadow=shadow, shadow_rv=shadow_rv)
+    labels = np.zeros(index.size, np.uint32)
+    labels[index >= 0] = fr.labels_N[index[index >= 0]]
+    for k, o in enumerate(objects):
+      sel = tag == 1000 + k
+      sem = {"vehicle": (10, 252), "two_wheeler": (31, 253), "person": (30, 254)}[o.kind]
+      labels[sel] = (sem[1] if o.mos == 2 else sem[0] if o.mos == 1 else 0) | ((1000 + k) << 16)
+    pts = np.c_[xyz2, rem2].astype(np.float32)
+    out.append(Frame(fr.seq, fr.idx, pts, fr.pose_4x4, labels, fr.name))
+  return out
+
+
+def score(seg, frames: list) -> dict:
+  """Recall of real and of pasted movers, precision and IoU over all points (raw labels)."""
+  from streammos_jax.evaluation.metric import confusion, moving_iou, precision_recall
+  from streammos_jax.data import label_maps
+  conf = np.zeros((3, 3), np.int64)
+  hit = {"real": [0, 0], "pasted": [0, 0]}
+  seg.reset()
+  for frame, labels in seg.stream(frames):
+    pred = labels["raw"].astype(np.int32)
+    truth = frame.truth_N
+    conf += confusion(pred, truth)
+    pasted = label_maps.instance(frame.labels_N) >= 1000
+    for name, sel in (("real", ~pasted), ("pasted", pasted)):
+      m = sel & (truth == 2)
+      hit[name][0] += int((pred[m] == 2).sum())
+      hit[name][1] += int(m.sum())
+  precision, recall = precision_recall(conf)
+  return {"iou": float(moving_iou(conf)), "precision": precision, "recall": recall,
+          **{f"{k}_recall": (h[0] / h[1] if h[1] else float("nan")) for k, h in hit.items()},
+          **{f"{k}_moving_points": h[1] for k, h in hit.items()}}
+
+
+def probe(config, variables, root: str, sequences: list[str], bank_dir: str, seed: int = 0,
+          num_objects: int = 8) -> dict:
+  """{way: {sequence: score}} for the four WAYS (same objects and draws in each)."""
+  from streammos_jax.data import augment
+  from streammos_jax.data.frames import kitti_frames
+  from streammos_jax.data.instance_bank import load_instance_bank
+  from streammos_jax.segment import Segmenter
+  from streammos_jax.segment.network import make_eval_step
+  aug = config.data.augment
+  bank = augment.ObjectBank([], load_instance_bank(bank_dir, int(aug.copy_paste_min_points)))
+  step_fn = make_eval_step(config)
+  result = {}
+  for seq in sequences:
+    frames = list(kitti_frames(root, [seq]))
+    finite = [np.all(np.isfinite(f.points_Nx4), axis=1) for f in frames]
+    frames = [dataclasses.replace(f, points_Nx4=f.points_Nx4[k], labels_N=f.labels_N[k])
+              for f, k in zip(frames, finite)]
+    ref = frames[-1]
+    span = (len(frames) - 1) * float(aug.copy_paste_frame_dt)
+    for placement, shadow in WAYS:
+      style = probe_style(placement)
+      rng = np.random.default_rng([seed, int(seq)])
+      objects = augment.plan_copy_paste(bank, ref.points_Nx4[:, :3].astype(np.float64),
+                                        ref.semantic_N, num_objects, config.grid, span, rng, style=style)
+      seg = Segmenter(config, variables, tta=False, variants=("raw",), step_fn=step_fn)
+      pasted = pasted_sequence(frames, objects, config.sensor, float(aug.copy_paste_frame_dt), shadow,
+                               SHADOW_RV)
+      key = f"{placement}, {'shadow' if shadow else 'no shadow'}"
+      result.setdefault(key, {})[seq] = score(seg, pasted)
+  return result
+
+
+def markdown(result: dict) -> str:
+  lines = ["| pastes | sequence | real movers: recall | pasted movers: recall | precision | moving IoU |",
+           "|---|---|---|---|---|---|"]
+  for way, per_seq in result.items():
+    for seq, s in per_seq.items():
+      lines.append(f"| {way} | {seq} | {100 * s['real_recall']:.1f} ({s['real_moving_points']}) | "
+                   f"{100 * s['pasted_recall']:.1f} ({s['pasted_moving_points']}) | "
+                   f"{100 * s['precision']:.1f} | {100 * s['iou']:.2f} |")
+  return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+  p = argparse.ArgumentParser(prog="python -m streammos_jax.experiments.paste_probe",
+                              description=__doc__.splitlines()[0])
+  p.add_argument("--checkpoint", required=True)
+  p.add_argument("--stage", type=int, default=None)
+  p.add_argument("--data-root", required=True, help="a SemanticKITTI folder of held-out labelled scans")
+  p.add_argument("--sequences", default="01,10")
+  p.add_argument("--bank", default="", help="instance bank folder (default: the config's, else the shared one)")
+  p.add_argument("--objects", type=int, default=8)
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--json", default="")
+  args = p.parse_args(argv)
+  from streammos_jax.checkpoint.loading import load_model
+  from streammos_jax.config import resolve_folders
+  from streammos_jax.config.paths import shared_data
+  from streammos_jax.errors import CheckpointError, ConfigError, DataError
+  seqs = [s.strip() for s in args.sequences.split(",") if s.strip()]
+  if "mini" in os.path.normpath(args.data_root) and set(seqs) & set(MINI_SEQUENCES):
+    print(f"error: {args.data_root}: real mini is for measuring only; probe held-out training scans",
+          file=sys.stderr)
+    return 1
+  try:
+    config, variables, _, _ = load_model(args.checkpoint, None, args.stage)
+    bank = args.bank or resolve_folders(config).data.augment.instance_bank or shared_data(
+        "kitti-instances", "--bank")
+    result = probe(config, variables, args.data_root, seqs, bank, args.seed, args.objects)
+  except (CheckpointError, ConfigError, DataError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
+  print(markdown(result))
+  if args.json:
+    with open(args.json, "w") as f:
+      json.dump(result, f, indent=1)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
