@@ -27,7 +27,8 @@ Deltas from configs/kitti_real_v1.py (the first recipe, which could collapse uns
   head's batches.
 Measured on this 2-core CPU (docs/RESULTS.md, "The held-out recipe"), from the seed-0 simulator
 model, fine-tuning seeds 0-2, real mini (stage 2, raw / V / VI): 36.64 +- 4.10 (worst 33.82) /
-36.86 +- 4.72 / 38.13 +- 3.54 (worst 35.53); the first recipe from the same model: V1_SUMMARY.
+36.86 +- 4.72 / 38.13 +- 3.54 (worst 35.53); the first recipe from the same model: 31.61 +- 8.57 (worst 21.71) / 32.28 +- 7.41 /
+34.38 +- 7.13 (worst 26.26).
 Stage 1: 98 steps, 835-898 s wall beside a second run; stage 2: 158-178 s.
 """
 from streammos_jax.configs import kitti_real_v1
