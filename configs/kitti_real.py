@@ -26,10 +26,10 @@ Deltas from configs/kitti_real_v1.py (the first recipe, which could collapse uns
   inference mode (`stage2.frozen_mode`), so its running statistics no longer drift on the movable
   head's batches.
 Measured on this 2-core CPU (docs/RESULTS.md, "The held-out recipe"), from the seed-0 simulator
-model, fine-tuning seeds 0-2, real mini (stage 2, raw / V / VI): 36.64 +- 4.10 (worst 33.82) /
-36.86 +- 4.72 / 38.13 +- 3.54 (worst 35.53); the first recipe from the same model: 31.61 +- 8.57 (worst 21.71) / 32.28 +- 7.41 /
-34.38 +- 7.13 (worst 26.26).
-Stage 1: 98 steps, 835-898 s wall beside a second run; stage 2: 158-178 s.
+model, fine-tuning seeds 0-4, real mini (stage 2, raw / V / VI): 34.23 +- 7.17 (worst 22.60) /
+34.60 +- 7.14 / 36.00 +- 5.99 (worst 26.31); the first recipe from the same model, seeds 0-2:
+31.61 +- 8.57 (worst 21.71) / 32.28 +- 7.41 / 34.38 +- 7.13 (worst 26.26). No run finds a moving
+person. Stage 1: 98 steps, 835-898 s wall beside a second run; stage 2: 158-178 s.
 """
 from streammos_jax.configs import kitti_real_v1
 
