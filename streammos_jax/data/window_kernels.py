@@ -104,6 +104,18 @@ def place_frame(rot_Nx3, t_3, rem_N, orig_N, lo_3, hi_3, bev_lo_2, cell_2, rv_4,
 
 
 @_jit
+def _put(n, p, head2, motion_Px3, movable_Px3, static_moving, probs_Nx3, raw_N, mov_probs_Nx3, mov_N) -> None:
+  """Slot p's softmax rows and labels onto scan point n."""
+  for c in range(3):
+    probs_Nx3[n, c] = motion_Px3[p, c]
+  raw_N[n] = _label(motion_Px3[p, 0], motion_Px3[p, 1], motion_Px3[p, 2], static_moving)
+  if head2:
+    for c in range(3):
+      mov_probs_Nx3[n, c] = movable_Px3[p, c]
+    mov_N[n] = _label(movable_Px3[p, 0], movable_Px3[p, 1], movable_Px3[p, 2], static_moving)
+
+
+@_jit
 def map_back(index_P, motion_Px3, movable_Px3, static_moving, probs_Nx3, raw_N, mov_probs_Nx3, mov_N) -> None:
   """The network's slots back onto the scan's points (index_P: point row, -1 padding): softmax
   rows and labels, argmax over the three classes (first maximum, NaN wins as in np.argmax) or,
@@ -113,13 +125,7 @@ def map_back(index_P, motion_Px3, movable_Px3, static_moving, probs_Nx3, raw_N, 
     n = index_P[p]
     if n < 0:
       continue
-    for c in range(3):
-      probs_Nx3[n, c] = motion_Px3[p, c]
-    raw_N[n] = _label(motion_Px3[p, 0], motion_Px3[p, 1], motion_Px3[p, 2], static_moving)
-    if head2:
-      for c in range(3):
-        mov_probs_Nx3[n, c] = movable_Px3[p, c]
-      mov_N[n] = _label(movable_Px3[p, 0], movable_Px3[p, 1], movable_Px3[p, 2], static_moving)
+    _put(n, p, head2, motion_Px3, movable_Px3, static_moving, probs_Nx3, raw_N, mov_probs_Nx3, mov_N)
 
 
 @_jit
@@ -139,13 +145,7 @@ def map_back_spread(index_P, inverse_N, num_kept, motion_Px3, movable_Px3, stati
     p = slot_K[j]
     if p < 0:
       continue
-    for c in range(3):
-      probs_Nx3[n, c] = motion_Px3[p, c]
-    raw_N[n] = _label(motion_Px3[p, 0], motion_Px3[p, 1], motion_Px3[p, 2], static_moving)
-    if head2:
-      for c in range(3):
-        mov_probs_Nx3[n, c] = movable_Px3[p, c]
-      mov_N[n] = _label(movable_Px3[p, 0], movable_Px3[p, 1], movable_Px3[p, 2], static_moving)
+    _put(n, p, head2, motion_Px3, movable_Px3, static_moving, probs_Nx3, raw_N, mov_probs_Nx3, mov_N)
 
 
 @_jit

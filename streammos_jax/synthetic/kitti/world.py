@@ -24,8 +24,8 @@ from streammos_jax.synthetic.kitti.ground import TabulatedGround
 from streammos_jax.synthetic.kitti.scene import Scene, build_scene
 from streammos_jax.synthetic.primitives import Parts
 from streammos_jax.synthetic.scene import DT
-from streammos_jax.synthetic.world.layout import MOVING_SPEED, Lane, path_frame
-from streammos_jax.synthetic.world.motion import idm
+from streammos_jax.synthetic.world.layout import MOVING_SPEED, Lane, path_frame, without_ego
+from streammos_jax.synthetic.world.motion import idm, lane_leaders
 _MOVING = classes.moving_lut()
 _ROUGH = np.zeros(260)
 _ROUGH[[VEGETATION, TERRAIN]] = 0.03
@@ -244,11 +244,7 @@ def _simulate(rng, scene, ag: kitti_traffic.Agents, n_veh, ego, stop_u, frames,
   dt = DT / steps_per_frame
   n_steps = (frames + warmup) * steps_per_frame
   veh = np.arange(A) < n_veh
-  leader = np.full(A, -1)
-  for li in np.unique(lane_of[veh]):
-    ids = np.where(veh & (lane_of == li))[0]
-    ids = ids[np.argsort(u0[ids])]
-    leader[ids[:-1]] = ids[1:]
+  leader = lane_leaders(lane_of, u0, veh)
   K = max(max((len(s) for s in stop_u), default=0), 1)
   stops = np.full((A, K), np.inf)
   always = np.zeros((A, K), bool)
@@ -289,9 +285,7 @@ def _simulate(rng, scene, ag: kitti_traffic.Agents, n_veh, ego, stop_u, frames,
   dist = U - U[:1]
   phase = 2 * np.pi * dist / stride[None, :] + rng.uniform(0, 2 * np.pi, A)[None, :]
   gait = np.clip(speed / 1.2, 0.0, 1.0)
-  others = np.arange(A) != ego
-  remap = -np.ones(A, np.int64)
-  remap[others] = np.arange(A - 1)
+  others, remap = without_ego(A, ego)
   parts = ag.b.build()
   for pr in parts.values():
     pr.agent[:] = remap[pr.agent]

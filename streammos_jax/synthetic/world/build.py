@@ -16,7 +16,7 @@ from streammos_jax.synthetic.scene import DT
 from streammos_jax.synthetic.primitives import PrimBuilder
 from streammos_jax.synthetic.world import motion, props, traffic
 from streammos_jax.synthetic.world import movers as movers_lib
-from streammos_jax.synthetic.world.layout import StreetLayout
+from streammos_jax.synthetic.world.layout import StreetLayout, without_ego
 from streammos_jax.synthetic.world.model import Agents, World
 from streammos_jax.synthetic.world.traffic import AgentTable
 from streammos_jax.synthetic.world.vehicles import InstanceIds, parked_row
@@ -67,9 +67,7 @@ def build_world(rng: np.random.Generator, frames: int, warmup: int = 30,
 
   # The ego is no agent of the world: the others are renumbered without it.
   A = len(table)
-  others = np.arange(A) != ego
-  remap = -np.ones(A, np.int64)
-  remap[others] = np.arange(A - 1)
+  others, remap = without_ego(A, ego)
   agent_prims = table.prims.build()
   for pr in agent_prims.values():
     pr.agent[:] = remap[pr.agent]

@@ -176,3 +176,11 @@ def path_frame(yaw: float, gx: float, gy: float) -> np.ndarray:
   left /= np.linalg.norm(left)
   up = np.cross(f, left)
   return np.stack([f, left, up], axis=1)
+
+
+def without_ego(num_agents: int, ego: int) -> tuple[np.ndarray, np.ndarray]:
+  """The agents other than the ego (mask [A]) and their new ids (-1 for the ego)."""
+  others = np.arange(num_agents) != ego
+  remap = -np.ones(num_agents, np.int64)
+  remap[others] = np.arange(num_agents - 1)
+  return others, remap

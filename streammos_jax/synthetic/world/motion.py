@@ -21,6 +21,16 @@ from streammos_jax.synthetic.world.traffic import AgentTable
 STEPS_PER_FRAME = 2
 
 
+def lane_leaders(lane_of_A: np.ndarray, u_A: np.ndarray, vehicle_A: np.ndarray) -> np.ndarray:
+  """Each vehicle's leader: the next vehicle ahead (larger u) in its lane, -1 for none."""
+  leader = np.full(lane_of_A.shape[0], -1)
+  for li in np.unique(lane_of_A[vehicle_A]):
+    ids = np.where(vehicle_A & (lane_of_A == li))[0]
+    ids = ids[np.argsort(u_A[ids])]
+    leader[ids[:-1]] = ids[1:]
+  return leader
+
+
 def idm(u: np.ndarray, v: np.ndarray, v0: np.ndarray, length: np.ndarray, leader: np.ndarray,
         amax: np.ndarray, stops_u: np.ndarray, red: Callable[[int], np.ndarray], hold: np.ndarray,
         steps: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -92,12 +102,7 @@ def simulate(rng: np.random.Generator, lay: StreetLayout, table: AgentTable, n_v
   dt = DT / STEPS_PER_FRAME
   n_steps = (frames + warmup) * STEPS_PER_FRAME
   veh = np.arange(A) < n_veh
-  # Leaders: the next vehicle ahead in the same lane.
-  leader = np.full(A, -1)
-  for li in np.unique(lane_of[veh]):
-    ids = np.where(veh & (lane_of == li))[0]
-    ids = ids[np.argsort(u0[ids])]
-    leader[ids[:-1]] = ids[1:]
+  leader = lane_leaders(lane_of, u0, veh)
   # Stop lines: main-road traffic lights (cycle per crossing), cross-street inbound stop line.
   crossings = lay.crossings
   K = max(len(crossings), 1)
