@@ -237,6 +237,44 @@ def test_recipe_report_gives_mean_spread_and_worst_run(tmp_path, capsys):
   assert recipe_seeds.main(["--report", str(tmp_path / "none")]) == 1
 
 
+def test_recipe_report_splits_runs_by_base_model_and_reads_the_chosen_validation(tmp_path, capsys):
+  import json
+  from streammos_jax.experiments import recipe_seeds
+  for name, raw in (("ckpt_s0", 0.30), ("ckpt_s1", 0.50), ("ckpt_s1x_s0", 0.20)):
+    (tmp_path / name).mkdir()
+    _real_table(tmp_path / name / "real_table.json", raw, 50, 0)
+  with open(tmp_path / "ckpt_s0" / "metrics_stage1.jsonl", "w") as f:
+    for step, v in ((0, 0.03), (20, 0.25), (40, 0.1)):
+      f.write(json.dumps({"step": step, "val_moving_iou": v}) + "\n")
+      f.write(json.dumps({"step": step, "loss": 1.0}) + "\n")
+  rep = recipe_seeds.report(str(tmp_path))
+  base = rep["variants"]["raw"]["per_base"]
+  assert sorted(base) == ["ckpt", "ckpt_s1x"]
+  assert base["ckpt"]["mean"] == pytest.approx(0.4) and base["ckpt"]["worst"] == pytest.approx(0.3)
+  assert base["ckpt_s1x"]["n"] == 1
+  assert rep["chosen_val"]["ckpt_s0"] == pytest.approx(0.25) and np.isnan(rep["chosen_val"]["ckpt_s1"])
+  assert recipe_seeds.main(["--report", str(tmp_path)]) == 0
+  out = capsys.readouterr().out
+  assert "ckpt: 40.00 +- 14.14 (worst 30.00) over 2" in out and "ckpt_s0 30.00 (25.00)" in out
+
+
+def test_mover_facts_measures_speed_and_shift_in_cells_known_answer(tiny_root, tiny_config, capsys):
+  from conftest import CAR_SPEED, DT
+  from streammos_jax.experiments import mover_facts
+  facts = mover_facts.folder_facts(tiny_root, ["00"], tiny_config)
+  (car,) = facts["sequences"]["00"]          # the one moving car (252, instance 1), 40 points
+  cell = (tiny_config.grid.crop_max[0] - tiny_config.grid.crop_min[0]) / tiny_config.grid.bev_size
+  window = tiny_config.data.num_past_frames
+  assert car["kind"] == "car" and car["scans"] == 6 and car["points"] == 40
+  assert car["speed_mps"] == pytest.approx(CAR_SPEED, rel=1e-6)
+  assert car["window_shift_cells"] == pytest.approx(CAR_SPEED * DT * window / cell, rel=1e-6)
+  assert car["points_after_resample"] == pytest.approx(40 * min(1.0, tiny_config.data.points_per_frame / 380))
+  assert mover_facts.main(["--data-root", tiny_root, "--sequences", "00", "--config", "tiny"]) == 0
+  assert "| 00 | car | 6 | 40 |" in capsys.readouterr().out
+  assert mover_facts.main(["--data-root", tiny_root, "--sequences", "09"]) == 1
+  assert "error:" in capsys.readouterr().err
+
+
 def test_val_curve_reads_validation_rows(tmp_path, capsys):
   import json
   from streammos_jax.experiments import val_curve
@@ -270,6 +308,39 @@ def test_pasted_sequence_labels_pastes_apart_and_moves_them():
     # the newest frame holds it where it was placed; n frames earlier n x 0.1 s x 1.5 m/s back
     np.testing.assert_allclose(fr.points_Nx4[pasted, 0].mean(), 8.0 - 0.15 * (2 - n), atol=0.05)
     assert set(np.unique(fr.labels_N[~pasted])) <= {40, 50} and (~pasted).sum() > 4000
+
+
+def test_paste_probe_scores_each_pasted_kind_known_answer():
+  from streammos_jax.data.frames import Frame
+  from streammos_jax.experiments import paste_probe
+  # 10 real moving-car points, 4 pasted moving persons, 6 pasted moving cars, 20 static
+  sem = np.r_[np.full(10, 252), np.full(4, 254), np.full(6, 252), np.full(20, 40)].astype(np.uint32)
+  inst = np.r_[np.full(10, 1), np.full(4, 1000), np.full(6, 1001), np.zeros(20)].astype(np.uint32)
+  frame = Frame("01", 0, np.zeros((40, 4), np.float32), np.eye(4), sem | (inst << 16))
+  pred = np.ones(40, np.int32)
+  pred[:5] = pred[10:11] = pred[14:20] = 2        # half the real cars, one person, every pasted car
+
+  class Fake:
+    def reset(self):
+      pass
+
+    def stream(self, frames):
+      return ((f, {"raw": pred}) for f in frames)
+
+  s = paste_probe.score(Fake(), [frame])
+  assert s["real_recall"] == 0.5 and s["pasted_recall"] == 0.7
+  assert s["pasted_person_recall"] == 0.25 and s["pasted_vehicle_recall"] == 1.0
+  assert s["pasted_two_wheeler_moving_points"] == 0 and np.isnan(s["pasted_two_wheeler_recall"])
+  table = paste_probe.markdown({"same_range, shadow": {"01": s}})
+  assert "| same_range, shadow | 01 | 50.0 (10) | 70.0 (10) | 100.0 (6) | - | 25.0 (4) |" in table
+  assert paste_probe.parse_ways("same_range:shadow,anywhere:none") == (("same_range", True), ("anywhere", False))
+  assert paste_probe.parse_ways("all") == paste_probe.WAYS
+  with pytest.raises(ValueError, match="nowhere:shadow"):
+    paste_probe.parse_ways("nowhere:shadow")
+  assert paste_probe.parse_speeds("1,1.2,0.5") == (1.0, 1.2, 0.5)
+  for bad in ("1,2", "1,x,2", "1,-1,2", "1,nan,2"):
+    with pytest.raises(ValueError, match="three non-negative"):
+      paste_probe.parse_speeds(bad)
 
 
 # ----------------------------------------------------------------------------- the loop

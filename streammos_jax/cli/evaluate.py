@@ -74,3 +74,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
   """Console entry point (`streammos-evaluate`); returns the exit status."""
   return run_evaluate(parse_args(argv))
+
+
+if __name__ == "__main__":
+  import sys
+  sys.exit(main())

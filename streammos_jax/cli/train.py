@@ -67,3 +67,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   except USER_ERRORS as e:
     return fail(f"error: {e}")
   return run_train(config, args.workdir, args.stage, args.progress)
+
+
+if __name__ == "__main__":
+  import sys
+  sys.exit(main())

@@ -29,14 +29,43 @@ import numpy as np
 from streammos_jax.evaluation.real_table import MINI_SEQUENCES
 
 WAYS = (("same_range", True), ("same_range", False), ("anywhere", True), ("anywhere", False))
+KIND_OF_MOVING = {252: "vehicle", 253: "two_wheeler", 254: "person"}   # the labels pastes carry
 SHADOW_RV = (64, 2048)
 
 
-def probe_style(placement: str):
+PROBE_MIN_SPEED, PROBE_MAX_SPEED = (2.0, 2.0, 1.0), (15.0, 8.0, 3.0)   # m/s: vehicle, two-wheeler, person
+
+
+def probe_style(placement: str, min_speed: tuple = PROBE_MIN_SPEED, max_speed: tuple = PROBE_MAX_SPEED):
   """The probe's pastes: instance-bank objects, all moving, a kind then an object."""
   from streammos_jax.data import augment
-  return augment.PasteStyle(max_speed=(15.0, 8.0, 3.0), min_speed=(2.0, 2.0, 1.0), moving_p=1.0,
+  return augment.PasteStyle(max_speed=tuple(max_speed), min_speed=tuple(min_speed), moving_p=1.0,
                             external_p=1.0, placement=placement)
+
+
+def parse_ways(text: str) -> tuple:
+  """'all' or 'placement:shadow|none,...' -> a subset of WAYS."""
+  if text == "all":
+    return WAYS
+  out = []
+  for item in filter(None, text.split(",")):
+    placement, _, shadow = item.partition(":")
+    way = (placement, shadow == "shadow")
+    if way not in WAYS or shadow not in ("shadow", "none"):
+      raise ValueError(f"--ways: '{item}' is not one of same_range|anywhere : shadow|none")
+    out.append(way)
+  return tuple(out)
+
+
+def parse_speeds(text: str) -> tuple[float, float, float]:
+  """'2,2,1' -> three non-negative speeds in m/s (vehicle, two-wheeler, person)."""
+  try:
+    v = tuple(float(x) for x in text.split(","))
+  except ValueError:
+    v = ()
+  if len(v) != 3 or not all(np.isfinite(v)) or min(v) < 0:
+    raise ValueError(f"speeds '{text}': expected three non-negative m/s, vehicle,two-wheeler,person")
+  return v
 
 
 def pasted_sequence(frames: list, objects: list, sensor, dt: float, shadow: bool,
@@ -71,14 +100,16 @@ def score(seg, frames: list) -> dict:
   from streammos_jax.evaluation.metric import confusion, moving_iou, precision_recall
   from streammos_jax.data import label_maps
   conf = np.zeros((3, 3), np.int64)
-  hit = {"real": [0, 0], "pasted": [0, 0]}
+  hit = {"real": [0, 0], "pasted": [0, 0], **{f"pasted_{k}": [0, 0] for k in KIND_OF_MOVING.values()}}
   seg.reset()
   for frame, labels in seg.stream(frames):
     pred = labels["raw"].astype(np.int32)
     truth = frame.truth_N
     conf += confusion(pred, truth)
     pasted = label_maps.instance(frame.labels_N) >= 1000
-    for name, sel in (("real", ~pasted), ("pasted", pasted)):
+    sem = label_maps.semantic(frame.labels_N)
+    kinds = [(f"pasted_{k}", pasted & (sem == i)) for i, k in KIND_OF_MOVING.items()]
+    for name, sel in (("real", ~pasted), ("pasted", pasted), *kinds):
       m = sel & (truth == 2)
       hit[name][0] += int((pred[m] == 2).sum())
       hit[name][1] += int(m.sum())
@@ -89,8 +120,8 @@ def score(seg, frames: list) -> dict:
 
 
 def probe(config, variables, root: str, sequences: list[str], bank_dir: str, seed: int = 0,
-          num_objects: int = 8) -> dict:
-  """{way: {sequence: score}} for the four WAYS (same objects and draws in each)."""
+          num_objects: int = 8, ways: tuple = WAYS, speeds: tuple = (PROBE_MIN_SPEED, PROBE_MAX_SPEED)) -> dict:
+  """{way: {sequence: score}} for each of `ways` (same objects and draws in each)."""
   from streammos_jax.data import augment
   from streammos_jax.data.frames import kitti_frames
   from streammos_jax.data.instance_bank import load_instance_bank
@@ -107,8 +138,8 @@ def probe(config, variables, root: str, sequences: list[str], bank_dir: str, see
               for f, k in zip(frames, finite)]
     ref = frames[-1]
     span = (len(frames) - 1) * float(aug.copy_paste_frame_dt)
-    for placement, shadow in WAYS:
-      style = probe_style(placement)
+    for placement, shadow in ways:
+      style = probe_style(placement, *speeds)
       rng = np.random.default_rng([seed, int(seq)])
       objects = augment.plan_copy_paste(bank, ref.points_Nx4[:, :3].astype(np.float64),
                                         ref.semantic_N, num_objects, config.grid, span, rng, style=style)
@@ -121,13 +152,17 @@ def probe(config, variables, root: str, sequences: list[str], bank_dir: str, see
 
 
 def markdown(result: dict) -> str:
-  lines = ["| pastes | sequence | real movers: recall | pasted movers: recall | precision | moving IoU |",
-           "|---|---|---|---|---|---|"]
+  kinds = list(KIND_OF_MOVING.values())
+  lines = ["| pastes | sequence | real movers: recall | pasted movers: recall | "
+           + " | ".join(f"pasted {k}: recall" for k in kinds) + " | precision | moving IoU |",
+           "|---|---|---|---|" + "---|" * len(kinds) + "---|---|"]
+  cell = lambda s, k: (f"{100 * s[k + '_recall']:.1f} ({s[k + '_moving_points']})"
+                       if s.get(k + "_moving_points") else "-")
   for way, per_seq in result.items():
     for seq, s in per_seq.items():
-      lines.append(f"| {way} | {seq} | {100 * s['real_recall']:.1f} ({s['real_moving_points']}) | "
-                   f"{100 * s['pasted_recall']:.1f} ({s['pasted_moving_points']}) | "
-                   f"{100 * s['precision']:.1f} | {100 * s['iou']:.2f} |")
+      lines.append(f"| {way} | {seq} | {cell(s, 'real')} | {cell(s, 'pasted')} | "
+                   + " | ".join(cell(s, f"pasted_{k}") for k in kinds)
+                   + f" | {100 * s['precision']:.1f} | {100 * s['iou']:.2f} |")
   return "\n".join(lines)
 
 
@@ -141,6 +176,10 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--bank", default="", help="instance bank folder (default: the config's, else the shared one)")
   p.add_argument("--objects", type=int, default=8)
   p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--ways", default="all", help="'all', or e.g. 'same_range:shadow,same_range:none'")
+  p.add_argument("--min-speeds", default=",".join(map(str, PROBE_MIN_SPEED)),
+                 help="m/s of vehicle, two-wheeler, person pastes: the lower end of |v|")
+  p.add_argument("--max-speeds", default=",".join(map(str, PROBE_MAX_SPEED)), help="... and the upper end")
   p.add_argument("--json", default="")
   args = p.parse_args(argv)
   from streammos_jax.checkpoint.loading import load_model
@@ -148,6 +187,14 @@ def main(argv: list[str] | None = None) -> int:
   from streammos_jax.config.paths import shared_data
   from streammos_jax.errors import CheckpointError, ConfigError, DataError
   seqs = [s.strip() for s in args.sequences.split(",") if s.strip()]
+  try:
+    ways = parse_ways(args.ways)
+    speeds = tuple(parse_speeds(t) for t in (args.min_speeds, args.max_speeds))
+    if any(lo > hi for lo, hi in zip(*speeds)):
+      raise ValueError("a --min-speeds value is above its --max-speeds value")
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 1
   if "mini" in os.path.normpath(args.data_root) and set(seqs) & set(MINI_SEQUENCES):
     print(f"error: {args.data_root}: real mini is for measuring only; probe held-out training scans",
           file=sys.stderr)
@@ -156,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     config, variables, _, _ = load_model(args.checkpoint, None, args.stage)
     bank = args.bank or resolve_folders(config).data.augment.instance_bank or shared_data(
         "kitti-instances", "--bank")
-    result = probe(config, variables, args.data_root, seqs, bank, args.seed, args.objects)
+    result = probe(config, variables, args.data_root, seqs, bank, args.seed, args.objects, ways, speeds)
   except (CheckpointError, ConfigError, DataError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1

@@ -26,7 +26,6 @@ import numpy as np
 
 
 VARIANTS = ("raw", "V", "VI")
-TRAIN = "import sys; from streammos_jax.cli.train import main; sys.exit(main(sys.argv[1:]))"   # train.py
 MOVING_CAR, MOVING_PERSON = 252, 254
 
 
@@ -45,7 +44,7 @@ def run_one(config: str, base: str, seed: int, workdir: str, sets: list[str]) ->
     return {"workdir": workdir, "skipped": True}
   common = ["--config", config, "--workdir", workdir, "--noprogress", "--set", f"train.init_from={base}",
             "--set", f"seed={seed}"] + [a for s in sets for a in ("--set", s)]
-  train = [sys.executable, "-c", TRAIN]
+  train = [sys.executable, "-m", "streammos_jax.cli.train"]   # train.py
   steps = [[*train, "--stage", "1", *common], [*train, "--stage", "2", *common],
            [sys.executable, "-m", "streammos_jax.evaluation.real_table", "--checkpoint", workdir,
             "--json", table]]
@@ -93,8 +92,29 @@ def report(folder: str) -> dict:
         "per_sequence": {s: _stats([r["moving_iou"][v][s] for r in have]) for s in seqs},
         "recall_moving_car": _stats([recall_of(r, v, MOVING_CAR) for r in have]),
         "recall_moving_person": _stats([recall_of(r, v, MOVING_PERSON) for r in have]),
+        "per_base": {b: _stats([runs[n]["moving_iou"][v]["overall"] for n in names])
+                     for b, names in _by_base(runs).items()},
         "per_run": {n: r["moving_iou"][v]["overall"] for n, r in runs.items()}}
+  out["chosen_val"] = {n: _chosen_val(os.path.join(folder, n)) for n in runs}
   return out
+
+
+def _by_base(runs: dict) -> dict[str, list[str]]:
+  """Run names grouped by their simulator base model (`<base>_s<seed>`, as `main` names them)."""
+  groups: dict[str, list[str]] = {}
+  for n in sorted(runs):
+    groups.setdefault(n.rsplit("_s", 1)[0], []).append(n)
+  return groups
+
+
+def _chosen_val(workdir: str) -> float:
+  """The best in-training validation moving IoU of stage 1 (what chose the checkpoint); NaN if none."""
+  path = os.path.join(workdir, "metrics_stage1.jsonl")
+  if not os.path.isfile(path):
+    return float("nan")
+  with open(path) as f:
+    vals = [row["val_moving_iou"] for row in map(json.loads, f) if "val_moving_iou" in row]
+  return max(vals) if vals else float("nan")
 
 
 def markdown(name: str, rep: dict) -> str:
@@ -108,6 +128,12 @@ def markdown(name: str, rep: dict) -> str:
     lines.append(f"| {v} | {pct(s['overall'])} | {100 * s['overall']['best']:.2f} | {seq} | "
                  f"{100 * car['mean']:.1f} (worst {100 * car['worst']:.1f}) | "
                  f"{100 * person['mean']:.1f} (worst {100 * person['worst']:.1f}) |")
+  raw = rep["variants"].get("raw")
+  if raw:
+    lines += ["", "raw by simulator base model: " + "; ".join(
+        f"{b}: {pct(x)} over {x['n']}" for b, x in raw["per_base"].items())]
+    lines += ["raw per run (in-training validation that chose it): " + ", ".join(
+        f"{n} {100 * x:.2f} ({100 * rep['chosen_val'][n]:.2f})" for n, x in raw["per_run"].items())]
   return "\n".join(lines)
 
 
