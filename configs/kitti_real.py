@@ -25,11 +25,13 @@ Deltas from configs/kitti_real_v1.py (the first recipe, which could collapse uns
 - Stage 2 leaves the moving head as stage 1 chose it: the frozen network's batch norm in
   inference mode (`stage2.frozen_mode`), so its running statistics no longer drift on the movable
   head's batches.
-Measured on this 2-core CPU (docs/RESULTS.md, "The held-out recipe"), from the seed-0 simulator
-model, fine-tuning seeds 0-4, real mini (stage 2, raw / V / VI): 34.23 +- 7.17 (worst 22.60) /
-34.60 +- 7.14 / 36.00 +- 5.99 (worst 26.31); the first recipe from the same model, seeds 0-2:
-31.61 +- 8.57 (worst 21.71) / 32.28 +- 7.41 / 34.38 +- 7.13 (worst 26.26). No run finds a moving
-person. Stage 1: 98 steps, 835-898 s wall beside a second run; stage 2: 158-178 s.
+Measured on this 2-core CPU (docs/RESULTS.md, "The held-out recipe" and "A second simulator
+model"), fine-tuning seeds 0-4 from each of two simulator models (seed 0 and seed 1 of `python
+train.py --stage 1`), real mini, stage 2: raw 32.38 +- 5.58 over the 10 runs (worst 22.60, best
+41.34; 34.23 +- 7.17 from seed 0, 30.53 +- 3.18 from seed 1), V 33.86 +- 5.51 and VI 34.60 +- 4.77
+(worst 26.31) over 9. The first recipe, 4 runs: raw 30.00 +- 7.70 (worst 21.71). No run finds a
+moving person, and 05 and 07 stay at 0. Stage 1: 98 steps, 835-898 s wall beside a second run
+(1771 s beside two others on a slower machine); stage 2: 158-178 s.
 """
 from streammos_jax.configs import kitti_real_v1
 
