@@ -135,9 +135,9 @@ def tiny_config():
 
 
 def sample_root() -> str | None:
-  """The real SemanticKITTI sample (env STREAMMOS_SAMPLE or ../shared/data/...), or None."""
+  """The real SemanticKITTI sample (env STREAMMOS_SAMPLE or $STREAMMOS_SHARED/data/...), or None."""
   path = os.environ.get("STREAMMOS_SAMPLE") or os.path.join(
-      REPO_ROOT, "..", "shared", "data", "semantickitti-sample")
+      os.environ["STREAMMOS_SHARED"], "data", "semantickitti-sample")
   return path if os.path.isdir(os.path.join(path, "sequences", "00")) else None
 
 

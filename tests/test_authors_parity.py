@@ -23,10 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
 
 REF = os.environ.get("STREAMMOS_AUTHORS_PARITY") or os.path.join(
-    REPO_ROOT, "..", "shared", "reference", "authors-parity")
+    os.environ["STREAMMOS_SHARED"], "reference", "authors-parity")   # conftest: ../shared if unset
 pytestmark = pytest.mark.skipif(
     not os.path.isfile(os.path.join(REF, "golden_stage1.npz")),
     reason=f"authors' golden reference not found at {REF} (../shared absent)")

@@ -41,7 +41,7 @@ import pytest
 from conftest import REPO_ROOT
 
 REF = os.environ.get("STREAMMOS_AUTHORS_PARITY") or os.path.join(
-    REPO_ROOT, "..", "shared", "reference", "authors-parity")
+    os.environ["STREAMMOS_SHARED"], "reference", "authors-parity")   # conftest: ../shared if unset
 GOLDEN = os.path.join(REPO_ROOT, "tests", "data", "authors_train_golden_stage{}.npz")
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(
     not os.path.isfile(os.path.join(REF, "state_dict_stage1.npz")),

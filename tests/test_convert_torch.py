@@ -12,13 +12,12 @@ import zipfile
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
 from streammos_jax.convert_torch import (ConversionError, PthError, convert, load_state_dict,
                                          write_workdir)
 from streammos_jax.convert_torch.pth_reader import read_pth, write_pth
 
 REF = os.environ.get("STREAMMOS_AUTHORS_PARITY") or os.path.join(
-    REPO_ROOT, "..", "shared", "reference", "authors-parity")
+    os.environ["STREAMMOS_SHARED"], "reference", "authors-parity")   # conftest: ../shared if unset
 needs_ref = pytest.mark.skipif(not os.path.isfile(os.path.join(REF, "state_dict_stage1.npz")),
                                reason=f"authors' state dict not found at {REF} (../shared absent)")
 
