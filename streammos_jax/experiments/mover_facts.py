@@ -27,7 +27,7 @@ KINDS = {252: "car", 253: "cyclist", 254: "person", 255: "motorcyclist", 256: "o
 
 def sequence_movers(seq_dir: str) -> list[dict]:
   """Per moving instance of one sequence: kind, and per scan its points, range and world centroid."""
-  from streammos_jax.data import kitti_io
+  from streammos_jax.data import kitti_io, label_maps
   poses = kitti_io.read_poses(seq_dir)
   times = kitti_io.read_times(os.path.join(seq_dir, "times.txt"))
   tracks: dict[tuple[int, int], dict] = {}
@@ -36,7 +36,7 @@ def sequence_movers(seq_dir: str) -> list[dict]:
     lab = kitti_io.read_labels(kitti_io.label_path(seq_dir, idx), len(pts))
     if idx >= len(poses) or idx >= len(times):
       raise ValueError(f"{seq_dir}: scan {idx} has no pose or time (poses.txt / times.txt too short)")
-    sem, ins = lab & 0xFFFF, lab >> 16
+    sem, ins = label_maps.semantic(lab), label_maps.instance(lab)
     for cls in KINDS:
       for k in np.unique(ins[sem == cls]):
         xyz = pts[(sem == cls) & (ins == k), :3].astype(np.float64)

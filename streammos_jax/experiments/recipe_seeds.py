@@ -109,11 +109,11 @@ def _by_base(runs: dict) -> dict[str, list[str]]:
 
 def _chosen_val(workdir: str) -> float:
   """The best in-training validation moving IoU of stage 1 (what chose the checkpoint); NaN if none."""
-  path = os.path.join(workdir, "metrics_stage1.jsonl")
-  if not os.path.isfile(path):
+  from streammos_jax.experiments.val_curve import validations
+  try:
+    vals = [row["val_moving_iou"] for row in validations(workdir, 1) if "val_moving_iou" in row]
+  except ValueError:   # no metrics file
     return float("nan")
-  with open(path) as f:
-    vals = [row["val_moving_iou"] for row in map(json.loads, f) if "val_moving_iou" in row]
   return max(vals) if vals else float("nan")
 
 
