@@ -11,6 +11,7 @@ from streammos_jax.data import kitti_io
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The real data and references beside the checkout (config/paths.py); a user sets it themselves.
 os.environ.setdefault("STREAMMOS_SHARED", os.path.join(os.path.dirname(REPO_ROOT), "shared"))
+SHARED = os.environ["STREAMMOS_SHARED"]
 
 
 def pytest_configure(config):

@@ -39,7 +39,7 @@ sys.path.insert(0, os.path.join(REPO, "tests"))
 
 import numpy as np  # noqa: E402
 
-SHARED = os.path.join(REPO, "..", "shared", "data")
+SHARED = os.path.join(os.environ.get("STREAMMOS_SHARED") or os.path.join(REPO, "..", "shared"), "data")
 SIM_CASES = {"sim": (("04", "05"), 10, False), "sim_tta": (("04",), 6, True)}
 MINI = (os.path.join(SHARED, "semantickitti-mini"), ("04", "05", "07"))
 SAMPLE = os.path.join(SHARED, "semantickitti-sample", "sequences", "00")

@@ -25,7 +25,8 @@ sys.path.insert(0, os.getcwd())
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-REF = os.path.join(os.getcwd(), "..", "shared", "reference", "authors-parity")
+REF = os.path.join(os.environ.get("STREAMMOS_SHARED") or os.path.join(os.getcwd(), "..", "shared"),
+                   "reference", "authors-parity")
 
 
 def _flat(tree, prefix: str) -> dict:

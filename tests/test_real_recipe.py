@@ -9,14 +9,13 @@ import shutil
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
 from streammos_jax.data import augment, label_maps
 from streammos_jax.data.instance_bank import load_instance_bank
 from streammos_jax.data.kitti_io import DataError
 from streammos_jax.data.training_data import open_training_data
 from streammos_jax.training.validation import collapse_warning
 
-SHARED = os.environ.get("STREAMMOS_SHARED") or os.path.join(REPO_ROOT, "..", "shared")
+SHARED = os.environ["STREAMMOS_SHARED"]   # conftest: ../shared if unset
 TRAIN_ROOT = os.path.join(SHARED, "data", "semantickitti-train")
 BANK = os.path.join(SHARED, "data", "kitti-instances")
 needs_train = pytest.mark.skipif(not os.path.isdir(os.path.join(TRAIN_ROOT, "sequences", "01")),

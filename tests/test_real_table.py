@@ -8,12 +8,12 @@ import shutil
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT, sample_root
+from conftest import SHARED, sample_root
 from helpers import run_cli
 from streammos_jax.checkpoint.loading import load_model
 from streammos_jax.evaluation.real_table import format_markdown, real_table
 
-MINI = os.path.join(REPO_ROOT, "..", "shared", "data", "semantickitti-mini")
+MINI = os.path.join(SHARED, "data", "semantickitti-mini")
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +63,7 @@ def test_cli_on_real_folders(two_stage_workdir, tmp_path):
   out = str(tmp_path / "real.json")
   r = run_cli(["-m", "streammos_jax.evaluation.real_table", "--baseline", "--checkpoint", two_stage_workdir,
                "--max-frames", "2", "--json", out, "--no-progress"],
-              env_extra={"STREAMMOS_SHARED": os.path.join(REPO_ROOT, "..", "shared")})
+              env_extra={"STREAMMOS_SHARED": SHARED})
   assert r.returncode == 0, r.stderr
   result = json.load(open(out))
   assert result["method"] == "distance_baseline" and result["labelled_frames"] == 4

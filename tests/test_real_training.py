@@ -13,17 +13,16 @@ import os
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
+from conftest import SHARED
 from streammos_jax.data import augment, label_maps
 from streammos_jax.data.kitti_io import DataError
 from streammos_jax.data.training_data import MixedRuns, open_training_data
 
-TRAIN_ROOT = os.environ.get("STREAMMOS_REAL_TRAIN") or os.path.join(
-    REPO_ROOT, "..", "shared", "data", "semantickitti-train")
+TRAIN_ROOT = os.environ.get("STREAMMOS_REAL_TRAIN") or os.path.join(SHARED, "data", "semantickitti-train")
 needs_train = pytest.mark.skipif(
     not os.path.isdir(os.path.join(TRAIN_ROOT, "sequences", "01")),
-    reason=f"real training scans not found at {TRAIN_ROOT} (../shared/data/semantickitti-train; "
-           "set STREAMMOS_REAL_TRAIN)")
+    reason=f"real training scans not found at {TRAIN_ROOT} ($STREAMMOS_SHARED/data/semantickitti-train; "
+           "set STREAMMOS_SHARED or STREAMMOS_REAL_TRAIN)")
 SEQS = ("00", "01", "02", "03", "06", "10")
 # The authors' copy-paste classes (their bank's eight folders) as SemanticKITTI static ids.
 AUTHORS_CLASSES = {10: "car", 18: "truck", 20: "other-vehicle", 11: "bicycle", 31: "bicyclist",
@@ -294,9 +293,9 @@ def test_evaluate_reads_val_and_test_from_val_root():
 def test_real_table_leaves_the_sample_out_for_a_model_trained_on_it(tmp_path):
   from configs import kitti_real, small
   from streammos_jax.evaluation.real_table import trained_on_sample
-  DEFAULT_SAMPLE = os.path.join(REPO_ROOT, "..", "shared", "data", "semantickitti-sample")
+  DEFAULT_SAMPLE = os.path.join(SHARED, "data", "semantickitti-sample")
   if not os.path.isdir(os.path.join(DEFAULT_SAMPLE, "sequences", "00")):
-    pytest.skip("../shared/data/semantickitti-sample absent")
+    pytest.skip(f"{DEFAULT_SAMPLE} absent")
   c = kitti_real.get_config()
   c.data.root = TRAIN_ROOT
   assert trained_on_sample(c, DEFAULT_SAMPLE)

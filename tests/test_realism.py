@@ -14,7 +14,7 @@ from streammos_jax.synthetic.realism import report as realism
 from streammos_jax.synthetic.realism import stats as rs
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SAMPLE = os.path.join(REPO, "..", "shared", "data", "semantickitti-sample")
+SAMPLE = os.path.join(os.environ["STREAMMOS_SHARED"], "data", "semantickitti-sample")   # conftest: ../shared if unset
 needs_real = pytest.mark.skipif(not os.path.isdir(SAMPLE),
                                 reason=f"real SemanticKITTI sample not found at {SAMPLE}")
 

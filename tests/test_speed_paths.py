@@ -20,10 +20,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
+from conftest import REPO_ROOT, SHARED
 
 GOLDEN = os.path.join(REPO_ROOT, "tests", "data", "speed_golden.npz")
-REF = os.path.join(REPO_ROOT, "..", "shared", "reference", "authors-parity")
+REF = os.path.join(SHARED, "reference", "authors-parity")
 TOL = 1e-5
 sys.path.insert(0, os.path.join(REPO_ROOT, "tests"))
 

@@ -14,7 +14,7 @@ from sklearn.cluster import DBSCAN
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import reference_voting as ref  # noqa: E402
-from conftest import REPO_ROOT, sample_root  # noqa: E402
+from conftest import REPO_ROOT, SHARED, sample_root  # noqa: E402
 
 from streammos_jax.data import kitti_io, label_maps  # noqa: E402
 from helpers import fake_predictions  # noqa: E402
@@ -23,7 +23,7 @@ from streammos_jax.voting.dbscan import dbscan_labels  # noqa: E402
 
 PAPER = dict(voxel_size=(100.0 / 512, 100.0 / 512, 0.2), crop_min=(-50.0, -50.0, -4.0), crop_max=(50.0, 50.0, 2.0))
 SMALL = dict(voxel_size=(0.5, 0.5, 0.2), crop_min=(-32.0, -32.0, -4.0), crop_max=(32.0, 32.0, 2.0))
-MINI = os.path.join(REPO_ROOT, "..", "shared", "data", "semantickitti-mini")
+MINI = os.path.join(SHARED, "data", "semantickitti-mini")
 
 
 def assert_stream_identical(frames, crop, M=8, stores="raw"):
