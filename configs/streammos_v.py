@@ -34,6 +34,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.data.val_sequences = ("08",)
   c.data.test_sequences = tuple(f"{i:02d}" for i in range(11, 22))
   c.data.num_past_frames = 2        # N; the network sees N + 1 frames
+  c.data.frame_step = 1             # scans between two of a window's frames (1: the authors' t, t-1, t-2)
   c.data.points_per_frame = 130_000 # training resample size V
   c.data.eval_points = 160_000      # smallest evaluation pad size (larger scans: buckets, dataset.py)
   c.data.run_length = 3             # T windows per training sample (memory streamed through them)

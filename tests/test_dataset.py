@@ -301,3 +301,20 @@ def test_sequence_start_future_mirrors_the_run(tiny_root, tiny_config):
   from streammos_jax.config import validate
   with pytest.raises(ValueError, match="data.sequence_start='past': expected one of 'future', 'repeat'"):
     validate(bad, "config")
+
+
+def test_frame_step_spaces_window_frames(tiny_root, tiny_config):
+  """`data.frame_step` 2: a window of frame t holds t, t-2, t-4 (train and eval), the earliest
+  repeated at a start; the moving car shifts twice as far between two of its frames."""
+  cfg = tiny_config.copy_and_resolve_references()
+  cfg.data.frame_step = 2
+  two = SemanticKittiSequences(tiny_root, ["00"], cfg)
+  N = cfg.data.num_past_frames
+  assert [two._history("00", 4, n, False) for n in range(N + 1)] == [4 - 2 * n for n in range(N + 1)]
+  assert [two._history("00", 1, n, False) for n in range(N + 1)] == [1] + [0] * N
+  w1 = SemanticKittiSequences(tiny_root, ["00"], tiny_config).window("00", 4, "eval")
+  w2 = two.window("00", 4, "eval")
+  car = slice(N_STATIC + 40, N_STATIC + 80)
+  shift = lambda w: np.linalg.norm((w["feats_FxPx7"][0, car, :3] - w["feats_FxPx7"][1, car, :3]).mean(0))
+  assert shift(w2) == pytest.approx(2 * shift(w1), rel=0.05)
+  np.testing.assert_array_equal(w2["feats_FxPx7"][0], w1["feats_FxPx7"][0])

@@ -178,3 +178,23 @@ def test_map_back_spread_is_map_back_then_every_point_its_kept_points_row():
     want = k[np.maximum(inverse, 0)]
     want[inverse < 0] = 0
     np.testing.assert_array_equal(g, want)
+
+
+def test_scan_history_frame_step():
+  """`data.frame_step` k: windows hold t, t-k, t-2k; at a sequence start the earliest repeats."""
+  from streammos_jax.data.window import frame_step
+  from streammos_jax.errors import ConfigError
+  history = ScanHistory(3, step=2)
+  got = []
+  for t in range(7):
+    frames = history.push(scan_frame(np.full((1, 4), t, np.float32), np.eye(4)))
+    got.append([int(f.xyz_Nx3[0, 0]) for f in frames])
+  assert got == [[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 1, 0], [4, 2, 0], [5, 3, 1], [6, 4, 2]]
+  one = ScanHistory(3)
+  assert [int(f.xyz_Nx3[0, 0]) for t in range(4) for f in [one.push(scan_frame(np.full((1, 4), t, np.float32),
+                                                                                np.eye(4)))[2]]] == [0, 0, 0, 1]
+  import ml_collections
+  assert frame_step(load_config("tiny")) == 1
+  for bad in (0, -1, 1.5, True):
+    with pytest.raises(ConfigError, match="data.frame_step"):
+      frame_step(ml_collections.ConfigDict({"data": {"frame_step": bad}}))

@@ -143,6 +143,7 @@ SCHEMA: dict[str, Kind] = {
     "data.val_sequences": SEQUENCES,
     "data.test_sequences": SEQUENCES,
     "data.num_past_frames": INT,
+    "data.frame_step": INT,
     "data.points_per_frame": INT,
     "data.eval_points": INT,
     "data.run_length": INT,

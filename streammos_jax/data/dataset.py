@@ -1,7 +1,7 @@
 """SemanticKITTI sequences as network windows and training runs (DESIGN "Data").
 
-A window for frame t holds frames [t, t-1, ..., t-N] (N = data.num_past_frames) moved into frame
-t with inv(P_t) @ P_{t-n}; at a sequence start, missing predecessors repeat the earliest frame.
+A window for frame t holds frames [t, t-k, ..., t-Nk] (N = data.num_past_frames, k = data.frame_step,
+1 by default) moved into frame t with inv(P_t) @ P_{t-nk}; at a sequence start, missing predecessors repeat the earliest frame.
 A training sample is a run of T = data.run_length consecutive windows, oldest first, sharing one
 augmentation draw. At a sequence start, `data.sequence_start` chooses between two rules for
 training runs (docs/DEVIATIONS.md): 'repeat' (ours) starts runs at frame T - 1 and repeats the
@@ -24,7 +24,7 @@ import numpy as np
 
 from streammos_jax.data import augment, features, kitti_io, label_maps
 from streammos_jax.data.frames import SequenceInfo, open_sequence
-from streammos_jax.data.window import ScanFrame, eval_pad_size, eval_window  # noqa: F401 (eval_pad_size: API)
+from streammos_jax.data.window import ScanFrame, eval_pad_size, eval_window, frame_step  # noqa: F401 (eval_pad_size: API)
 
 
 @dataclasses.dataclass
@@ -52,6 +52,7 @@ class SemanticKittiSequences:
     self.sensor = config.sensor
     self.data_cfg = config.data
     self.num_past = int(config.data.num_past_frames)
+    self.frame_step = frame_step(config)
     self.run_length = int(config.data.run_length)
     self.sequence_start = str(config.data.sequence_start)
     self._seqs: dict[str, SequenceInfo] = {}
@@ -182,9 +183,10 @@ class SemanticKittiSequences:
       raise ValueError(f"mode must be 'train' or 'eval', got {mode!r}")
     s = self._seqs[seq]
     pos = self._position(seq, idx)
-    loaded = [self._frame(seq, s.indices[max(pos - n, 0)]) for n in range(self.num_past + 1)]
+    at = [self._history(seq, pos, n, False) for n in range(self.num_past + 1)]
+    loaded = [self._frame(seq, s.indices[q]) for q in at]
     scans = [ScanFrame(fr.xyz_Nx3, fr.remission_N, fr.orig_index_N, fr.num_points,
-                       s.poses_Sx4x4[s.indices[max(pos - n, 0)]]) for n, fr in enumerate(loaded)]
+                       s.poses_Sx4x4[s.indices[q]]) for q, fr in zip(at, loaded)]
     out = eval_window(scans, self.config, pad_to, name=kitti_io.scan_path(s.path, idx))
     keep = out["index_P"] >= 0
     cur = loaded[0]
@@ -199,19 +201,20 @@ class SemanticKittiSequences:
   def run_positions(self, seq: str, last: int) -> tuple[list[int], bool]:
     """The windows' frame positions of the run ending at `last` (stacked oldest first) and
     whether the run mirrors time (`data.sequence_start` 'future' at a sequence start)."""
-    if self._mirrors_start(seq) and last < self.run_length - 1 + self.num_past:
+    if self._mirrors_start(seq) and last < self.run_length - 1 + self.num_past * self.frame_step:
       return [last + k for k in range(self.run_length - 1, -1, -1)], True
     return [max(last - k, 0) for k in range(self.run_length - 1, -1, -1)], False
 
   def _mirrors_start(self, seq: str) -> bool:
     """Whether runs at `seq`'s start mirror time: 'future', and the frames after them exist."""
     return (self.sequence_start == "future"
-            and len(self._seqs[seq].indices) > self.run_length - 1 + self.num_past)
+            and len(self._seqs[seq].indices) > self.run_length - 1 + self.num_past * self.frame_step)
 
   def _history(self, seq: str, p: int, n: int, forward: bool) -> int:
-    """Position of window p's n-th frame: p - n (the first frame repeated before the start), or
-    p + n in a mirrored run."""
-    return min(p + n, len(self._seqs[seq].indices) - 1) if forward else max(p - n, 0)
+    """Position of window p's n-th frame: p - nk (k = data.frame_step; the first frame repeated
+    before the start), or p + nk in a mirrored run."""
+    d = n * self.frame_step
+    return min(p + d, len(self._seqs[seq].indices) - 1) if forward else max(p - d, 0)
 
   def train_sample(self, i: int, rng: np.random.Generator) -> dict:
     """Run i: T consecutive training windows (oldest first) with one augmentation draw."""

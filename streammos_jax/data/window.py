@@ -1,7 +1,7 @@
 """The network's input for one frame at test time: the eval window (DESIGN "Data").
 
-A window for frame t holds frames [t, t-1, ..., t-N] (N = data.num_past_frames) moved into frame
-t with inv(P_t) @ P_{t-n} and cropped; at a sequence start, missing predecessors repeat the
+A window for frame t holds frames [t, t-k, ..., t-Nk] (N = data.num_past_frames, k = data.frame_step,
+1 by default) moved into frame t with inv(P_t) @ P_{t-nk} and cropped; at a sequence start, missing predecessors repeat the
 earliest frame. Every frame is padded to one point count, `eval_pad_size` of its largest frame:
 `data.eval_points` is the smallest bucket, larger scans (a real HDL-64E scan holds ~120k points in
 the crop) go to the next power of two times 1 or 1.5, so the jitted step compiles once per bucket
@@ -16,6 +16,7 @@ import numpy as np
 
 from streammos_jax.data import features
 from streammos_jax.data import window_kernels as K
+from streammos_jax.errors import ConfigError
 
 
 def eval_pad_size(num_points: int, min_points: int) -> int:
@@ -109,11 +110,21 @@ def _grid_constants(grid, sensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
   return bev_lo, cell, rv
 
 
-class ScanHistory:
-  """The last F scans of the current sequence, newest first, for `eval_window`."""
+def frame_step(config) -> int:
+  """`data.frame_step`, the scans between two frames of a window (t, t-k, ..., t-Nk); >= 1."""
+  step = config.data.get("frame_step", 1)
+  if not isinstance(step, int) or isinstance(step, bool) or step < 1:
+    raise ConfigError(f"data.frame_step={step!r}: expected a whole number of scans >= 1 (1: t, t-1, t-2)")
+  return step
 
-  def __init__(self, num_frames: int):
-    self._scans: collections.deque = collections.deque(maxlen=int(num_frames))
+
+class ScanHistory:
+  """The scans of the current sequence that the next windows need, newest first, for `eval_window`:
+  F frames `step` scans apart (t, t-step, ..., t-(F-1)*step)."""
+
+  def __init__(self, num_frames: int, step: int = 1):
+    self.num_frames, self.step = int(num_frames), int(step)
+    self._scans: collections.deque = collections.deque(maxlen=(self.num_frames - 1) * self.step + 1)
 
   def reset(self) -> None:
     self._scans.clear()
@@ -121,5 +132,5 @@ class ScanHistory:
   def push(self, scan: ScanFrame) -> list[ScanFrame]:
     """Adds the newest scan; returns F scans, the earliest repeated at a sequence start."""
     self._scans.appendleft(scan)
-    frames = list(self._scans)
-    return frames + [frames[-1]] * (self._scans.maxlen - len(frames))
+    last = len(self._scans) - 1
+    return [self._scans[min(n * self.step, last)] for n in range(self.num_frames)]

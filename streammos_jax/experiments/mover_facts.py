@@ -72,7 +72,7 @@ def folder_facts(root: str, sequences: list[str], config) -> dict:
   from streammos_jax.data import kitti_io
   crop = np.asarray(config.grid.crop_max, np.float64) - np.asarray(config.grid.crop_min, np.float64)
   cell = float(crop[0] / config.grid.bev_size)
-  window = int(config.data.num_past_frames)
+  window = int(config.data.num_past_frames) * int(config.data.get("frame_step", 1))
   out = {"root": root, "bev_cell_m": cell, "window_scans": window,
          "points_per_frame": int(config.data.points_per_frame), "sequences": {}}
   for seq in sequences:

@@ -181,9 +181,11 @@ def main(argv: list[str] | None = None) -> int:
                  help="m/s of vehicle, two-wheeler, person pastes: the lower end of |v|")
   p.add_argument("--max-speeds", default=",".join(map(str, PROBE_MAX_SPEED)), help="... and the upper end")
   p.add_argument("--json", default="")
+  p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                 help="override a value of the checkpoint's config, e.g. --set data.frame_step=2")
   args = p.parse_args(argv)
   from streammos_jax.checkpoint.loading import load_model
-  from streammos_jax.config import resolve_folders
+  from streammos_jax.config import apply_overrides, resolve_folders
   from streammos_jax.config.paths import shared_data
   from streammos_jax.errors import CheckpointError, ConfigError, DataError
   seqs = [s.strip() for s in args.sequences.split(",") if s.strip()]
@@ -201,6 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     return 1
   try:
     config, variables, _, _ = load_model(args.checkpoint, None, args.stage)
+    config = apply_overrides(config, list(args.set))
     bank = args.bank or resolve_folders(config).data.augment.instance_bank or shared_data(
         "kitti-instances", "--bank")
     result = probe(config, variables, args.data_root, seqs, bank, args.seed, args.objects, ways, speeds)

@@ -22,7 +22,7 @@ import numpy as np
 
 from streammos_jax.data import window_kernels as K
 from streammos_jax.data.features import point_coords, point_features
-from streammos_jax.data.window import ScanHistory, eval_window, scan_frame
+from streammos_jax.data.window import ScanHistory, eval_window, frame_step, scan_frame
 from streammos_jax.config import validate
 from streammos_jax.errors import ConfigError
 from streammos_jax.model import streammos as model
@@ -136,7 +136,7 @@ class NetworkPredictor:
     self.tta = bool(tta)
     self.variables = {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
     self.step_fn = step_fn or make_eval_step(config)
-    self._history = ScanHistory(int(config.data.num_past_frames) + 1)
+    self._history = ScanHistory(int(config.data.num_past_frames) + 1, frame_step(config))
     self.input_voxel = float(config.eval.input_voxel)
     self.input_stride = int(config.eval.input_stride)
     if not self.input_voxel >= 0.0:
