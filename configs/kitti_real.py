@@ -29,7 +29,7 @@ Measured on this 2-core CPU (docs/RESULTS.md, "The held-out recipe" and "A secon
 model"), fine-tuning seeds 0-4 from each of two simulator models (seed 0 and seed 1 of `python
 train.py --stage 1`), real mini, stage 2: raw 32.38 +- 5.58 over the 10 runs (worst 22.60, best
 41.34; 34.23 +- 7.17 from seed 0, 30.53 +- 3.18 from seed 1), V 33.86 +- 5.51 and VI 34.60 +- 4.77
-(worst 26.31) over 9. The first recipe, 4 runs: raw 30.00 +- 7.70 (worst 21.71). No run finds a
+(worst 26.31) over 9. The first recipe, 10 runs: raw 34.17 +- 7.93 (worst 21.71). No run finds a
 moving person, and 05 and 07 stay at 0. Stage 1: 98 steps, 835-898 s wall beside a second run
 (1771 s beside two others on a slower machine); stage 2: 158-178 s.
 """

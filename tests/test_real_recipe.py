@@ -234,6 +234,11 @@ def test_recipe_report_gives_mean_spread_and_worst_run(tmp_path, capsys):
   assert "| raw | 40.00 +- 10.00 (worst 30.00) | 50.00 | 04: 40.0 (30.0), 05: 41.0 (31.0), 07: 42.0 (32.0) " \
          "| 70.0 (worst 60.0) | 40.0 (worst 20.0) |" in out
   assert recipe_seeds.main(["--report", str(tmp_path / "none")]) == 1
+  # Another table of the same runs (measured with other settings) is reported on its own.
+  _real_table(tmp_path / "ckpt_s0" / "real_table_k3.json", 0.10, 60, 40)
+  assert recipe_seeds.main(["--report", str(tmp_path), "--table", "real_table_k3.json"]) == 0
+  assert "| raw | 10.00 +- nan (worst 10.00) |" in capsys.readouterr().out
+  assert (tmp_path / "report_real_table_k3.json").is_file()
 
 
 def test_recipe_report_splits_runs_by_base_model_and_reads_the_chosen_validation(tmp_path, capsys):

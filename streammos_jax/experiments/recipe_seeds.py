@@ -3,6 +3,7 @@
     python -m streammos_jax.experiments.recipe_seeds --config kitti_real --bases ckpt,ckpt_s1 \\
         --seeds 0-4 --out runs/recipe_kitti_real [--jobs 2]
     python -m streammos_jax.experiments.recipe_seeds --report runs/recipe_kitti_real runs/recipe_kitti_real_v1
+    python -m streammos_jax.experiments.recipe_seeds --report runs/recipe_kitti_real --table real_table_k3.json
 
 For every (base, seed) it runs the README's commands: `train.py --stage 1 --config C --workdir W
 --set train.init_from=BASE --set seed=S`, then stage 2, then `streammos-real-table --checkpoint W
@@ -71,16 +72,16 @@ def _stats(x: list[float]) -> dict:
           "worst": float(a.min()), "best": float(a.max()), "n": int(a.size)}
 
 
-def report(folder: str) -> dict:
-  """The statistics of every run under `folder` that has a real_table.json."""
+def report(folder: str, table: str = "real_table.json") -> dict:
+  """The statistics of every run under `folder` that has a `table` (real_table's --json)."""
   runs = {}
   for name in sorted(os.listdir(folder)):
-    path = os.path.join(folder, name, "real_table.json")
+    path = os.path.join(folder, name, table)
     if os.path.isfile(path):
       with open(path) as f:
         runs[name] = json.load(f)
   if not runs:
-    raise ValueError(f"{folder}: no run with a real_table.json")
+    raise ValueError(f"{folder}: no run with a {table}")
   out = {"runs": sorted(runs), "variants": {}}
   for v in VARIANTS:
     have = [r for r in runs.values() if v in r.get("moving_iou", {})]
@@ -147,12 +148,17 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--jobs", type=int, default=2)
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
   p.add_argument("--report", nargs="+", metavar="FOLDER")
+  p.add_argument("--table", default="real_table.json", metavar="FILE",
+                 help="with --report: the table file each run holds (e.g. one measured with other "
+                      "--set values, `streammos-real-table --checkpoint W --set data.frame_step=3 --json "
+                      "W/real_table_k3.json`)")
   args = p.parse_args(argv)
   if args.report:
     try:
       for folder in args.report:
-        rep = report(folder)
-        with open(os.path.join(folder, "report.json"), "w") as f:
+        rep = report(folder, args.table)
+        stem = "" if args.table == "real_table.json" else "_" + os.path.splitext(args.table)[0]
+        with open(os.path.join(folder, f"report{stem}.json"), "w") as f:
           json.dump(rep, f, indent=1)
         print(markdown(os.path.basename(os.path.normpath(folder)), rep) + "\n")
     except (OSError, ValueError) as e:
