@@ -18,10 +18,11 @@ of 23.8 / 36.2 / 37.1 (mean of the four), and step 3 was taken. Measured on real
 stage 2, on this 2-core CPU (`python -m streammos_jax.experiments.recipe_seeds --config
 kitti_real_step3 --bases runs/base1,ckpt --seeds 0-4 --out runs/step3`; 3 of its 10 runs made:
 seeds 1 and 2 from the seed-1 simulator model, seed 0 from the seed-0 one): raw 42.37 +- 2.52
-(worst 39.84; 44.89 / 39.84 / 42.38), V 42.71 +- 2.48, VI 45.58 +- 6.46 (worst 39.68), each run 8-12
-points above its twin trained with the authors' window, from fewer static points called moving.
-Moving-person recall 0.0-0.1 %: the longer window does not find mini's walking persons. Stage 1
-with two other runs beside it: about 40 min.
+(worst 39.84; 44.89 / 39.84 / 42.38), V 42.71 +- 2.48, VI 45.58 +- 6.46 (worst 39.68), each
+run 7.6-11.9 points above its twin trained with the authors' window, from fewer static points
+called moving.
+Moving-person recall 0.0-0.1 %: the longer window does not find mini's walking persons. A run
+(stage 1, stage 2, the mini table) took 37-41 min with three or four other runs beside it.
 """
 from streammos_jax.configs import kitti_real
 

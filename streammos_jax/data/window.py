@@ -112,7 +112,7 @@ def _grid_constants(grid, sensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def frame_step(config) -> int:
   """`data.frame_step`, the scans between two frames of a window (t, t-k, ..., t-Nk); >= 1."""
-  step = config.data.get("frame_step", 1)
+  step = config.data.frame_step
   if not isinstance(step, int) or isinstance(step, bool) or step < 1:
     raise ConfigError(f"data.frame_step={step!r}: expected a whole number of scans >= 1 (1: t, t-1, t-2)")
   return step

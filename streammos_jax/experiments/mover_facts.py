@@ -70,9 +70,10 @@ def instance_facts(track: dict, cell_m: float, window_scans: int, points_per_fra
 def folder_facts(root: str, sequences: list[str], config) -> dict:
   """mover facts of every sequence, and the grid they are measured against."""
   from streammos_jax.data import kitti_io
+  from streammos_jax.data.window import frame_step
   crop = np.asarray(config.grid.crop_max, np.float64) - np.asarray(config.grid.crop_min, np.float64)
   cell = float(crop[0] / config.grid.bev_size)
-  window = int(config.data.num_past_frames) * int(config.data.get("frame_step", 1))
+  window = int(config.data.num_past_frames) * frame_step(config)
   out = {"root": root, "bev_cell_m": cell, "window_scans": window,
          "points_per_frame": int(config.data.points_per_frame), "sequences": {}}
   for seq in sequences:
