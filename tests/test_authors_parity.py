@@ -23,9 +23,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import SHARED
+
 
 REF = os.environ.get("STREAMMOS_AUTHORS_PARITY") or os.path.join(
-    os.environ["STREAMMOS_SHARED"], "reference", "authors-parity")   # conftest: ../shared if unset
+    SHARED, "reference", "authors-parity")   # $STREAMMOS_SHARED, ../shared if unset
 pytestmark = pytest.mark.skipif(
     not os.path.isfile(os.path.join(REF, "golden_stage1.npz")),
     reason=f"authors' golden reference not found at {REF} (../shared absent)")

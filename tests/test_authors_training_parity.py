@@ -38,10 +38,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
+from conftest import REPO_ROOT, SHARED
 
 REF = os.environ.get("STREAMMOS_AUTHORS_PARITY") or os.path.join(
-    os.environ["STREAMMOS_SHARED"], "reference", "authors-parity")   # conftest: ../shared if unset
+    SHARED, "reference", "authors-parity")   # $STREAMMOS_SHARED, ../shared if unset
 GOLDEN = os.path.join(REPO_ROOT, "tests", "data", "authors_train_golden_stage{}.npz")
 pytestmark = [pytest.mark.slow, pytest.mark.skipif(
     not os.path.isfile(os.path.join(REF, "state_dict_stage1.npz")),

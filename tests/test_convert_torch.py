@@ -16,8 +16,10 @@ from streammos_jax.convert_torch import (ConversionError, PthError, convert, loa
                                          write_workdir)
 from streammos_jax.convert_torch.pth_reader import read_pth, write_pth
 
+from conftest import SHARED
+
 REF = os.environ.get("STREAMMOS_AUTHORS_PARITY") or os.path.join(
-    os.environ["STREAMMOS_SHARED"], "reference", "authors-parity")   # conftest: ../shared if unset
+    SHARED, "reference", "authors-parity")   # $STREAMMOS_SHARED, ../shared if unset
 needs_ref = pytest.mark.skipif(not os.path.isfile(os.path.join(REF, "state_dict_stage1.npz")),
                                reason=f"authors' state dict not found at {REF} (../shared absent)")
 

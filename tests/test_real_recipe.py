@@ -15,7 +15,7 @@ from streammos_jax.data.kitti_io import DataError
 from streammos_jax.data.training_data import open_training_data
 from streammos_jax.training.validation import collapse_warning
 
-SHARED = os.environ["STREAMMOS_SHARED"]   # conftest: ../shared if unset
+from conftest import SHARED   # $STREAMMOS_SHARED, ../shared if unset
 TRAIN_ROOT = os.path.join(SHARED, "data", "semantickitti-train")
 BANK = os.path.join(SHARED, "data", "kitti-instances")
 needs_train = pytest.mark.skipif(not os.path.isdir(os.path.join(TRAIN_ROOT, "sequences", "01")),
