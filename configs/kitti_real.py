@@ -32,6 +32,9 @@ train.py --stage 1`), real mini, stage 2: raw 32.38 +- 5.58 over the 10 runs (wo
 (worst 26.31) over 9. The first recipe, 10 runs: raw 34.17 +- 7.93 (worst 21.71). No run finds a
 moving person, and 05 and 07 stay at 0. Stage 1: 98 steps, 835-898 s wall beside a second run
 (1771 s beside two others on a slower machine); stage 2: 158-178 s.
+The README's recipe is `configs/kitti_real_step3.py`, this with the network's frames three scans
+apart (`data.frame_step = 3`): 41.63 +- 7.74 raw (worst 28.53) over the same ten (simulator model,
+seed) pairs, and a higher held-out validation in every pair.
 """
 from streammos_jax.configs import kitti_real_v1
 

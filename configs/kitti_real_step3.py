@@ -14,15 +14,20 @@ cells. The simulator model it starts from keeps its step-1 window; the fine-tune
 Chosen on held-out training scans only (docs/RESULTS.md, "A longer window"): the same four
 held-out-recipe models at test-time steps 1 / 2 / 3, with real KITTI pedestrians walking at
 1.0-1.6 m/s pasted into 01 and 10 (`paste_probe --set data.frame_step=K`), gave a probe moving IoU
-of 23.8 / 36.2 / 37.1 (mean of the four), and step 3 was taken. Measured on real mini afterwards,
-stage 2, on this 2-core CPU (`python -m streammos_jax.experiments.recipe_seeds --config
-kitti_real_step3 --bases runs/base1,ckpt --seeds 0-4 --out runs/step3`; 3 of its 10 runs made:
-seeds 1 and 2 from the seed-1 simulator model, seed 0 from the seed-0 one): raw 42.37 +- 2.52
-(worst 39.84; 44.89 / 39.84 / 42.38), V 42.71 +- 2.48, VI 45.58 +- 6.46 (worst 39.68), each
-run 7.6-11.9 points above its twin trained with the authors' window, from fewer static points
-called moving.
-Moving-person recall 0.0-0.1 %: the longer window does not find mini's walking persons. A run
-(stage 1, stage 2, the mini table) took 37-41 min with three or four other runs beside it.
+of 23.8 / 36.2 / 37.1 (mean of the four), and step 3 was taken. Trained, its held-out validation
+(01 + 10) is above its k = 1 twin's in all ten (simulator model, seed) pairs (26.95 against 22.78
+on average), which is why it is the README's recipe.
+
+Measured on real mini afterwards, stage 2, on this 2-core AMD EPYC (`python -m
+streammos_jax.experiments.recipe_seeds --config kitti_real_step3 --bases runs/base1,ckpt --seeds
+0-4 --out runs/step3`; five fine-tuning seeds on each of the seed-1 and seed-0 simulator models):
+raw 41.63 +- 7.74 over the 10 runs (worst 28.53, best 54.30; 36.93 +- 6.33 from the seed-1 model,
+46.34 +- 6.26 from the seed-0 one), V 41.55 +- 7.14 (worst 28.56), VI 43.68 +- 7.93 (worst
+30.25). The held-out recipe (`configs/kitti_real.py`, k = 1) run the same way: 32.38 +- 5.58
+(worst 22.60); 9 of the 10 runs here beat their twin there. The gain is precision, from fewer
+static points called moving. Moving-person recall 0.0-1.6 %: the longer window does not find
+mini's walking persons, and 05 and 07 stay at 0.0-1.8. Stage 1 took 644-889 s with a second run
+beside it, stage 2 147-207 s.
 """
 from streammos_jax.configs import kitti_real
 
