@@ -25,16 +25,26 @@ Deltas from configs/kitti_real_v1.py (the first recipe, which could collapse uns
 - Stage 2 leaves the moving head as stage 1 chose it: the frozen network's batch norm in
   inference mode (`stage2.frozen_mode`), so its running statistics no longer drift on the movable
   head's batches.
-Measured on this 2-core CPU (docs/RESULTS.md, "The held-out recipe" and "A second simulator
-model"), fine-tuning seeds 0-4 from each of two simulator models (seed 0 and seed 1 of `python
-train.py --stage 1`), real mini, stage 2: raw 32.38 +- 5.58 over the 10 runs (worst 22.60, best
-41.34; 34.23 +- 7.17 from seed 0, 30.53 +- 3.18 from seed 1), V 33.86 +- 5.51 and VI 34.60 +- 4.77
-(worst 26.31) over 9. The first recipe, 10 runs: raw 34.17 +- 7.93 (worst 21.71). No run finds a
-moving person, and 05 and 07 stay at 0. Stage 1: 98 steps, 835-898 s wall beside a second run
-(1771 s beside two others on a slower machine); stage 2: 158-178 s.
-The README's recipe is `configs/kitti_real_step3.py`, this with the network's frames three scans
-apart (`data.frame_step = 3`): 41.63 +- 7.74 raw (worst 28.53) over the same ten (simulator model,
-seed) pairs, and a higher held-out validation in every pair.
+- The network's three frames are 3 scans apart (t, t-3, t-6; `data.frame_step = 3`; 0.6 s at
+  10 Hz) instead of the authors' t, t-1, t-2, in training and at test time. The simulator model it
+  starts from keeps its step-1 window; the fine-tune adapts it. Chosen on the held-out split: at
+  test time only, with real KITTI pedestrians walking at 1.0-1.6 m/s pasted into 01 and 10, four
+  models trained at step 1 gave a probe moving IoU of 23.8 / 36.2 / 37.1 at steps 1 / 2 / 3; then,
+  trained at step 3, every one of ten runs had a higher held-out validation than its step-1 twin
+  (26.95 against 22.78 on average). configs/kitti_real_step1.py is this recipe with the authors'
+  window (what this file held before).
+
+Measured on this 2-core AMD EPYC (docs/RESULTS.md, "A longer window"), fine-tuning seeds 0-4 from
+each of two simulator models (seed 0 and seed 1 of `python train.py --stage 1`), real mini, stage
+2 (`python -m streammos_jax.experiments.recipe_seeds --config kitti_real --bases runs/base1,ckpt
+--seeds 0-4 --out runs/recipe`; the runs were made under this recipe's earlier name,
+kitti_real_step3): raw 41.63 +- 7.74 over the 10 runs (worst 28.53, best 54.30; 46.34 +- 6.26
+from seed 0, 36.93 +- 6.33 from seed 1), V 41.55 +- 7.14 (worst 28.56), VI 43.68 +- 7.93 (worst
+30.25). With the authors' window (configs/kitti_real_step1.py) the same ten: raw 32.38 +- 5.58
+(worst 22.60); 9 of the 10 runs here beat their twin. The gain is precision, from fewer static
+points called moving. Moving-person recall 0.0-1.6 %, and 05 and 07 stay at 0.0-1.8: the longer
+window does not find mini's walking persons. Stage 1: 98 steps, 644-889 s wall beside a second
+run; stage 2: 147-207 s.
 """
 from streammos_jax.configs import kitti_real_v1
 
@@ -60,4 +70,5 @@ def get_config():
   c.train.validate_start = True
   c.train.eval_every_steps = 20
   c.stage2.frozen_mode = "inference"
+  c.data.frame_step = 3
   return c

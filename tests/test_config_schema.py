@@ -104,6 +104,26 @@ def test_an_old_checkpoint_config_is_upgraded_then_checked(tmp_path, capsys):
   assert "eval.memory_frames -> eval.vote_frames" in err and "added data.frame_list_file from configs/tiny.py" in err
 
 
+def test_a_checkpoint_from_before_frame_step_keeps_the_authors_window(tmp_path, capsys):
+  """configs/kitti_real.py has data.frame_step = 3 now; a kitti_real checkpoint saved before the
+  key existed was trained on t, t-1, t-2 and must stream with it, not with today's file."""
+  from streammos_jax.checkpoint import store
+  assert config_lib.load_config("kitti_real").data.frame_step == 3
+  saved = config_lib.load_config("kitti_real").to_dict()
+  del saved["data"]["frame_step"]
+  del saved["data"]["frame_list_file"]
+  (tmp_path / "config.json").write_text(json.dumps(saved))
+  c = store.read_config(str(tmp_path))
+  assert c.data.frame_step == 1
+  assert c.data.frame_list_file == config_lib.load_config("kitti_real").data.frame_list_file
+  err = capsys.readouterr().err
+  assert "added data.frame_step=1 (the code before the key)" in err
+  assert "added data.frame_list_file from configs/kitti_real.py" in err
+  saved["data"]["frame_step"] = 3                       # saved with the key: kept as saved
+  (tmp_path / "config.json").write_text(json.dumps(saved))
+  assert store.read_config(str(tmp_path)).data.frame_step == 3
+
+
 def test_shared_data_paths_come_from_one_variable(monkeypatch, tmp_path):
   c = config_lib.load_config("kitti_real")
   assert c.data.root == "$STREAMMOS_SHARED/data/semantickitti-train"

@@ -6,9 +6,11 @@ every key and the others start from it. The package ships the repository's confi
 `streammos_jax.configs`, so a name (`kitti_real`) finds the same file from a checkout and from an
 installed wheel. Every config is checked against the schema (config/schema.py) where it enters.
 A checkpoint's saved config.json from an older version is upgraded when read (`upgrade_config`):
-renamed keys (RENAMED) get their new names, and keys added since take the value of the config
-file the checkpoint was trained with (its `name` field), else of the reference config; one line
-on stderr names them.
+renamed keys (RENAMED) get their new names; a key that changed what the code does when it was
+added (INTRODUCED) takes the value that means the code as it was before, because that is what the
+checkpoint was trained with, whatever its config file says today; other keys added since take the
+value of the config file the checkpoint was trained with (its `name` field), else of the reference
+config. One line on stderr names them.
 """
 from __future__ import annotations
 
@@ -30,6 +32,12 @@ RENAMED = {
     "eval.memory_stores": "eval.vote_stores",
     "eval.reset_memory": "eval.feature_memory_reset",
     "eval.reset_memory_every": "eval.feature_memory_reset_every",
+}
+# Key -> the value that means the code before the key existed. data.frame_step came in after
+# checkpoints trained with the authors' window t, t-1, t-2 (1), and configs/kitti_real.py has 3
+# since: an older kitti_real checkpoint must stream with the window it learned.
+INTRODUCED = {
+    "data.frame_step": 1,
 }
 
 
@@ -131,9 +139,15 @@ def upgrade_config(config, source: str) -> ml_collections.ConfigDict:
     name = str(config.get("name", ""))
     known = name in config_names()
     base = _import_config(config_path(name)) if known else reference_config()
-    for key in lost:
+    fixed = [k for k in lost if k in INTRODUCED]
+    for key in fixed:
+      _set(config, key, INTRODUCED[key])
+    from_file = [k for k in lost if k not in INTRODUCED]
+    for key in from_file:
       _set(config, key, _get(base, key))
-    added.append(f"{', '.join(lost)} from configs/{name if known else REFERENCE}.py")
+    added += [f"{k}={INTRODUCED[k]!r} (the code before the key)" for k in fixed]
+    if from_file:
+      added.append(f"{', '.join(from_file)} from configs/{name if known else REFERENCE}.py")
   if renamed or added:
     print(f"{source}: older config upgraded: " + "; ".join(
         (["renamed " + ", ".join(renamed)] if renamed else []) + (["added " + a for a in added])),
