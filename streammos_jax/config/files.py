@@ -135,19 +135,17 @@ def upgrade_config(config, source: str) -> ml_collections.ConfigDict:
         _set(config, new, value)
         renamed.append(f"{old} -> {new}")
   lost = missing_keys(config)
-  if lost:
+  for key in (k for k in lost if k in INTRODUCED):
+    _set(config, key, INTRODUCED[key])
+    added.append(f"{key}={INTRODUCED[key]!r} (the code before the key)")
+  from_file = [k for k in lost if k not in INTRODUCED]
+  if from_file:   # the config file is imported only when a key needs it
     name = str(config.get("name", ""))
     known = name in config_names()
     base = _import_config(config_path(name)) if known else reference_config()
-    fixed = [k for k in lost if k in INTRODUCED]
-    for key in fixed:
-      _set(config, key, INTRODUCED[key])
-    from_file = [k for k in lost if k not in INTRODUCED]
     for key in from_file:
       _set(config, key, _get(base, key))
-    added += [f"{k}={INTRODUCED[k]!r} (the code before the key)" for k in fixed]
-    if from_file:
-      added.append(f"{', '.join(from_file)} from configs/{name if known else REFERENCE}.py")
+    added.append(f"{', '.join(from_file)} from configs/{name if known else REFERENCE}.py")
   if renamed or added:
     print(f"{source}: older config upgraded: " + "; ".join(
         (["renamed " + ", ".join(renamed)] if renamed else []) + (["added " + a for a in added])),
