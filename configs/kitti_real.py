@@ -33,17 +33,29 @@ Deltas from configs/kitti_real_v1.py (the first recipe, which could collapse uns
   trained at step 3, every one of ten runs had a higher held-out validation than its step-1 twin
   (26.95 against 22.78 on average). configs/kitti_real_step1.py is this recipe with the authors'
   window (what this file held before).
+- At test time a point is moving when p(moving) / (p(static) + p(moving)) > 0.7
+  (`eval.moving_threshold`; the in-training validation keeps the argmax, so training and the
+  checkpoint chosen are those of the ten runs below). Chosen on the held-out split: over the ten
+  runs' chosen checkpoints, held-out moving IoU is 26.95 / 27.88 / 28.38 / 27.99 / 24.25 at
+  0.5 / 0.6 / 0.7 / 0.8 / 0.9, higher than the argmax's in 9 of 10 at 0.7 (`python -m
+  streammos_jax.experiments.threshold_sweep runs/recipe/* --data-root
+  $STREAMMOS_SHARED/data/semantickitti-train --sequences 01,10`).
 
 Measured on this 2-core AMD EPYC (docs/RESULTS.md, "A longer window"), fine-tuning seeds 0-4 from
 each of two simulator models (seed 0 and seed 1 of `python train.py --stage 1`), real mini, stage
 2 (`python -m streammos_jax.experiments.recipe_seeds --config kitti_real --bases runs/base1,ckpt
 --seeds 0-4 --out runs/recipe`; the runs were made under this recipe's earlier name,
-kitti_real_step3): raw 41.63 +- 7.74 over the 10 runs (worst 28.53, best 54.30; 46.34 +- 6.26
-from seed 0, 36.93 +- 6.33 from seed 1), V 41.55 +- 7.14 (worst 28.56), VI 43.68 +- 7.93 (worst
-30.25). With the authors' window (configs/kitti_real_step1.py) the same ten: raw 32.38 +- 5.58
-(worst 22.60); 9 of the 10 runs here beat their twin. The gain is precision, from fewer static
-points called moving. Moving-person recall 0.0-1.6 %, and 05 and 07 stay at 0.0-1.8: the longer
-window does not find mini's walking persons. Stage 1: 98 steps, 644-889 s wall beside a second
+kitti_real_step3, and labelled at 0.7 afterwards with `streammos-real-table --checkpoint W --set
+eval.moving_threshold=0.7`, which is what this file gives): raw 40.81 +- 7.08 over the 10 runs
+(worst 29.71, best 52.46; 44.28 +- 6.94 from seed 0, 37.35 +- 5.88 from seed 1), V 40.43 +-
+6.83 (worst 29.99), VI 44.01 +- 7.61 (worst 31.32). With the argmax (0.5) the same checkpoints
+gave raw 41.63 +- 7.74 (worst 28.53), V 41.55 +- 7.14, VI 43.68 +- 7.93 (worst 30.25): on mini
+the threshold trades recall for precision and is a wash (mean -0.82 raw, worst +1.18). With the
+authors' window (configs/kitti_real_step1.py) the same ten: raw 32.38 +- 5.58
+(worst 22.60, argmax); at the argmax 9 of the 10 runs here beat their twin, at 0.7 eight. The
+gain is precision, from fewer static points called moving. Moving-person recall is 0.0-1.6 % at
+the argmax and 0.0 at 0.7, and 05 and 07 stay at 0.0-1.8: the longer window does not find mini's
+walking persons. Stage 1: 98 steps, 644-889 s wall beside a second
 run; stage 2: 147-207 s.
 """
 from streammos_jax.configs import kitti_real_v1
@@ -71,4 +83,5 @@ def get_config():
   c.train.eval_every_steps = 20
   c.stage2.frozen_mode = "inference"
   c.data.frame_step = 3
+  c.eval.moving_threshold = 0.7
   return c

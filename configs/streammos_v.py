@@ -139,6 +139,9 @@ def get_config() -> ml_collections.ConfigDict:
   c.eval.split = "val"
   c.eval.tta = True                   # 4 flips, softmax averaged, in val and test [code]
   c.eval.raw_label = "argmax3"        # argmax over all three classes [code]; "static_moving": ours
+  # Ours, at test time only (the in-training validation keeps the argmax): a point is moving when
+  # p(moving) / (p(static) + p(moving)) > this; 0.5 leaves the argmax above untouched [code].
+  c.eval.moving_threshold = 0.5
   # The network's short-term feature memory:
   c.eval.feature_memory_reset = "never"   # runs on across sequences [code]; "sequence": restarted (ours)
   c.eval.feature_memory_reset_every = -1  # >0 also restarts it every k frames (memory probes)

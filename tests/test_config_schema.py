@@ -124,6 +124,19 @@ def test_a_checkpoint_from_before_frame_step_keeps_the_authors_window(tmp_path, 
   assert store.read_config(str(tmp_path)).data.frame_step == 3
 
 
+def test_a_checkpoint_from_before_moving_threshold_keeps_the_argmax(tmp_path, capsys):
+  """configs/kitti_real.py labels with eval.moving_threshold = 0.7 now; a checkpoint saved before
+  the key keeps the argmax (0.5) it was measured with."""
+  from streammos_jax.checkpoint import store
+  assert config_lib.load_config("kitti_real").eval.moving_threshold == 0.7
+  assert config_lib.load_config("tiny").eval.moving_threshold == 0.5
+  saved = config_lib.load_config("kitti_real").to_dict()
+  del saved["eval"]["moving_threshold"]
+  (tmp_path / "config.json").write_text(json.dumps(saved))
+  assert store.read_config(str(tmp_path)).eval.moving_threshold == 0.5
+  assert "added eval.moving_threshold=0.5 (the code before the key)" in capsys.readouterr().err
+
+
 def test_shared_data_paths_come_from_one_variable(monkeypatch, tmp_path):
   c = config_lib.load_config("kitti_real")
   assert c.data.root == "$STREAMMOS_SHARED/data/semantickitti-train"

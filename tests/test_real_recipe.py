@@ -237,7 +237,7 @@ def test_recipe_report_gives_mean_spread_and_worst_run(tmp_path, capsys):
   # Another table of the same runs (measured with other settings) is reported on its own.
   _real_table(tmp_path / "ckpt_s0" / "real_table_k3.json", 0.10, 60, 40)
   assert recipe_seeds.main(["--report", str(tmp_path), "--table", "real_table_k3.json"]) == 0
-  assert "| raw | 10.00 +- nan (worst 10.00) |" in capsys.readouterr().out
+  assert "| raw | 10.00 (one run) |" in capsys.readouterr().out   # no "+- nan" for a single run
   assert (tmp_path / "report_real_table_k3.json").is_file()
 
 
@@ -260,6 +260,7 @@ def test_recipe_report_splits_runs_by_base_model_and_reads_the_chosen_validation
   assert recipe_seeds.main(["--report", str(tmp_path)]) == 0
   out = capsys.readouterr().out
   assert "ckpt: 40.00 +- 14.14 (worst 30.00) over 2" in out and "ckpt_s0 30.00 (25.00)" in out
+  assert "ckpt_s1x: 20.00 (one run) over 1" in out
 
 
 def test_mover_facts_measures_speed_and_shift_in_cells_known_answer(tiny_root, tiny_config, capsys):
@@ -380,3 +381,34 @@ def test_fine_tune_validates_its_start_keeps_it_a_candidate_and_warns(stage1_wor
   c.data.val_sequences = ("01",)
   with pytest.raises(DataError, match="in both data.train_sequences and data.val_sequences"):
     train(c, str(tmp_path / "other"), stage=1, progress=False)
+
+
+def test_threshold_sweep_matches_validation_at_the_argmax_and_refuses_mini(stage1_workdir, tiny_root, tmp_path, capsys):
+  """At 0.5 the sweep is the in-training validation's number; the summary counts known answers;
+  mini's sequences are refused in one line."""
+  import json
+  from streammos_jax.checkpoint.loading import load_model
+  from streammos_jax.data.frames import kitti_frames
+  from streammos_jax.experiments import threshold_sweep
+  from streammos_jax.segment import Segmenter
+  from streammos_jax.training.validation import stream_metrics
+  config, variables, _, _ = load_model(stage1_workdir)
+  frames = list(kitti_frames(tiny_root, ["00"]))
+  seg = Segmenter(config, variables, tta=False, variants=("raw",))
+  got = threshold_sweep.sweep(seg, frames, (0.2, 0.5, 0.8))
+  want = stream_metrics(config, variables, frames, "val")
+  assert got[0.5]["iou"] == pytest.approx(want["val_moving_iou"])
+  assert got[0.2]["recall"] >= got[0.5]["recall"] >= got[0.8]["recall"]   # a higher bar finds fewer
+  summ = threshold_sweep.summary({"a": {0.5: {"iou": 0.2}, 0.7: {"iou": 0.3}},
+                                  "b": {0.5: {"iou": 0.4}, 0.7: {"iou": 0.1}}})
+  assert summ[0.7] == {"mean": pytest.approx(0.2), "worst": pytest.approx(0.1), "better": 1, "worse": 1}
+  assert threshold_sweep.main([stage1_workdir, "--data-root", tiny_root, "--sequences", "00,05"]) == 2
+  assert "05 is the measuring set" in capsys.readouterr().err
+  out_json = str(tmp_path / "sweep.json")
+  assert threshold_sweep.main([stage1_workdir, "--data-root", tiny_root, "--sequences", "00",
+                               "--thresholds", "0.7", "--json", out_json]) == 0
+  assert "| **mean** |" in capsys.readouterr().out
+  with open(out_json) as f:
+    assert sorted(json.load(f)["summary"]) == ["0.5", "0.7"]
+  with pytest.raises(SystemExit):
+    threshold_sweep.main([stage1_workdir, "--data-root", tiny_root, "--thresholds", "1.5"])

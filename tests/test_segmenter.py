@@ -232,3 +232,54 @@ def test_input_stride_gives_every_point_the_labels_of_the_kept_point_before_it(s
   both.eval.input_stride, both.eval.input_voxel = 2, 0.2
   with pytest.raises(ConfigError, match="not both"):
     Segmenter(both, variables)
+
+
+def test_moving_threshold_known_answer():
+  """eval.moving_threshold relabels by p(moving) / (p(static) + p(moving)); unseen rows keep theirs."""
+  from streammos_jax.segment.network import threshold_moving
+  probs = np.array([[0.1, 0.2, 0.7],     # share 0.78: moving at 0.7, static at 0.8
+                    [0.0, 0.4, 0.6],     # share 0.6: static at 0.7 (was moving)
+                    [0.6, 0.1, 0.3],     # unknown by the argmax; share 0.75 > 0.7: moving
+                    [0.6, 0.3, 0.1],     # unknown, share 0.25: stays unknown
+                    [0.0, 0.0, 0.0]],    # not seen by the network: keeps its label
+                   np.float32)
+  argmax = np.array([2, 2, 0, 0, 0], np.int32)
+  got = argmax.copy()
+  threshold_moving(probs, got, 0.7)
+  np.testing.assert_array_equal(got, [2, 1, 2, 0, 0])
+  got = argmax.copy()
+  threshold_moving(probs, got, 0.8)
+  np.testing.assert_array_equal(got, [1, 1, 0, 0, 0])
+  got = argmax.copy()
+  threshold_moving(probs, got, 0.2)
+  np.testing.assert_array_equal(got, [2, 2, 2, 2, 0])
+
+
+def test_moving_threshold_in_the_segmenter_and_not_in_validation(seg_parts, tiny_root):
+  """The Segmenter labels by the threshold (raw and what votes on it); the in-training validation
+  keeps the argmax, so the checkpoint it chooses does not depend on the test-time setting."""
+  from streammos_jax.segment.network import threshold_moving
+  from streammos_jax.training.validation import stream_metrics
+  config, variables = seg_parts
+  frames = _frames(tiny_root, ["00"])
+  plain = Segmenter(config, variables, variants=("raw", "V"))
+  strict = config.copy_and_resolve_references()
+  with strict.unlocked():
+    strict.eval.moving_threshold = 0.1
+  high = Segmenter(strict, variables, variants=("raw", "V"))
+  changed = 0
+  for f in frames:
+    a = plain(f.points_Nx4, f.pose_4x4)
+    want = plain.last.prediction.raw_N.copy()
+    threshold_moving(plain.last.prediction.probs_Nx3, want, 0.1)
+    b = high(f.points_Nx4, f.pose_4x4)
+    np.testing.assert_array_equal(b["raw"], want)
+    changed += int((a["raw"] != b["raw"]).sum())
+    assert ((a["raw"] == 2) <= (b["raw"] == 2)).all()   # a lower bar: never fewer moving points
+  assert changed > 0, "the tiny model gave no point a share of p(moving) between 0.1 and 0.5"
+  assert stream_metrics(strict, variables, frames, "val") == stream_metrics(config, variables, frames, "val")
+  bad = config.copy_and_resolve_references()
+  with bad.unlocked():
+    bad.eval.moving_threshold = 1.0
+  with pytest.raises(ConfigError, match=r"eval.moving_threshold=1.0: expected a share .* strictly between 0 and 1"):
+    Segmenter(bad, variables)

@@ -38,6 +38,7 @@ RENAMED = {
 # since: an older kitti_real checkpoint must stream with the window it learned.
 INTRODUCED = {
     "data.frame_step": 1,
+    "eval.moving_threshold": 0.5,   # the argmax, as before the key
 }
 
 

@@ -241,6 +241,7 @@ SCHEMA: dict[str, Kind] = {
     "eval.split": Choice("train", "val", "test"),
     "eval.tta": BOOL,
     "eval.raw_label": Choice("argmax3", "static_moving"),
+    "eval.moving_threshold": FLOAT,
     "eval.feature_memory_reset": Choice("never", "sequence"),
     "eval.feature_memory_reset_every": INT,
     "eval.vote_frames": INT,

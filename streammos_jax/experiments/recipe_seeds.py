@@ -119,7 +119,11 @@ def _chosen_val(workdir: str) -> float:
 
 
 def markdown(name: str, rep: dict) -> str:
-  pct = lambda s: f"{100 * s['mean']:.2f} +- {100 * s['sd']:.2f} (worst {100 * s['worst']:.2f})"
+  def pct(s: dict) -> str:
+    if s["n"] == 1:   # no spread to give
+      return f"{100 * s['mean']:.2f} (one run)"
+    return f"{100 * s['mean']:.2f} +- {100 * s['sd']:.2f} (worst {100 * s['worst']:.2f})"
+
   lines = [f"**{name}** ({len(rep['runs'])} runs: {', '.join(rep['runs'])})", "",
            "| variant | moving IoU mean +- sd (worst) | best | per sequence: mean (worst) | recall moving car | recall moving person |",
            "|---|---|---|---|---|---|"]

@@ -87,6 +87,26 @@ def flip_window(window: dict, config, tta: bool) -> dict:
   return out
 
 
+def threshold_moving(probs_Nx3: np.ndarray, labels_N: np.ndarray, threshold: float) -> None:
+  """`eval.moving_threshold` on labels the argmax gave, in place: a point is moving iff p(moving)
+  / (p(static) + p(moving)) > threshold; one the argmax called moving that falls under it becomes
+  static. Points the network did not see (probability rows of zeros) keep their label."""
+  p_s, p_m = probs_Nx3[:, 1], probs_Nx3[:, 2]
+  seen = probs_Nx3.any(axis=1)
+  moving = p_m > threshold * (p_s + p_m)
+  labels_N[seen & moving] = 2
+  labels_N[seen & ~moving & (labels_N == 2)] = 1
+
+
+def moving_threshold(config) -> float:
+  """`eval.moving_threshold`, checked: a share in (0, 1); 0.5 is the plain argmax."""
+  t = config.eval.moving_threshold
+  if not 0.0 < t < 1.0:
+    raise ConfigError(f"eval.moving_threshold={t!r}: expected a share of p(static) + p(moving) "
+                      f"strictly between 0 and 1 (0.5: the argmax)")
+  return float(t)
+
+
 def point_labels(probs_PxK: np.ndarray, raw_label: str) -> np.ndarray:
   """Class per point from softmax outputs: 'argmax3' [code] over all three classes (class 0,
   unknown, can win); 'static_moving' (ours) over static and moving only."""
@@ -139,6 +159,7 @@ class NetworkPredictor:
     self._history = ScanHistory(int(config.data.num_past_frames) + 1, frame_step(config))
     self.input_voxel = float(config.eval.input_voxel)
     self.input_stride = int(config.eval.input_stride)
+    self.moving_threshold = moving_threshold(config)
     if not self.input_voxel >= 0.0:
       raise ConfigError(f"eval.input_voxel={config.eval.input_voxel!r}: expected a voxel edge >= 0 (m; 0: off)")
     if self.input_stride < 1 or (self.input_stride > 1 and self.input_voxel > 0.0):
@@ -193,6 +214,8 @@ class NetworkPredictor:
       K.map_back(prep.index_P, *outputs)
     else:
       K.map_back_spread(prep.index_P, inv, prep.num_points, *outputs)
+    if self.moving_threshold != 0.5:
+      threshold_moving(probs, raw, self.moving_threshold)
     return Prediction(raw, probs, mov, int(prep.index_P.shape[-1]), net_ms, mov_probs)
 
 

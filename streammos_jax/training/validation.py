@@ -3,7 +3,8 @@
 The selection set chooses the best checkpoint (stage 1: moving IoU, stage 2: movable IoU). The
 watched set is only reported (configs/kitti_real.py selects on held-out real scans and watches
 simulated val 04). Each set reports moving IoU, precision and recall of the raw network, streamed
-with its memory carried, no TTA. A fine-tune also validates its starting model (step 0), so that
+with its memory carried, no TTA, labelled by the argmax (`eval.moving_threshold` is a test-time
+setting, chosen after training on the chosen checkpoint). A fine-tune also validates its starting model (step 0), so that
 the collapse check below has a reference and the start itself stays a candidate checkpoint.
 """
 from __future__ import annotations
@@ -22,8 +23,19 @@ from streammos_jax.segment import Segmenter
 from streammos_jax.segment.network import make_eval_step
 
 
+def argmax_config(config):
+  """`config` with eval.moving_threshold at 0.5 (the argmax), as in-training validation labels."""
+  if config.eval.moving_threshold == 0.5:
+    return config
+  config = config.copy_and_resolve_references()
+  with config.unlocked():
+    config.eval.moving_threshold = 0.5
+  return config
+
+
 def stream_metrics(config, variables: dict, frames, prefix: str, step_fn=None) -> dict[str, float]:
   """Moving IoU / precision / recall of the raw labels over `frames` (and movable IoU with head 2)."""
+  config = argmax_config(config)
   seg = Segmenter(config, variables, tta=False, variants=("raw",), step_fn=step_fn)
   conf = np.zeros((3, 3), np.int64)
   conf_movable = np.zeros((3, 3), np.int64)
