@@ -402,8 +402,10 @@ def test_threshold_sweep_matches_validation_at_the_argmax_and_refuses_mini(stage
   summ = threshold_sweep.summary({"a": {0.5: {"iou": 0.2}, 0.7: {"iou": 0.3}},
                                   "b": {0.5: {"iou": 0.4}, 0.7: {"iou": 0.1}}})
   assert summ[0.7] == {"mean": pytest.approx(0.2), "worst": pytest.approx(0.1), "better": 1, "worse": 1}
-  assert threshold_sweep.main([stage1_workdir, "--data-root", tiny_root, "--sequences", "00,05"]) == 2
-  assert "05 is the measuring set" in capsys.readouterr().err
+  mini = tmp_path / "semantickitti-mini"
+  mini.mkdir()
+  assert threshold_sweep.main([stage1_workdir, "--data-root", str(mini), "--sequences", "04"]) == 2
+  assert "the real mini set is for measuring only" in capsys.readouterr().err
   out_json = str(tmp_path / "sweep.json")
   assert threshold_sweep.main([stage1_workdir, "--data-root", tiny_root, "--sequences", "00",
                                "--thresholds", "0.7", "--json", out_json]) == 0

@@ -9,17 +9,16 @@ in-training validation does), relabels every scan at each threshold (a point is 
 p(moving) / (p(static) + p(moving)) > t; 0.5 is the argmax) and prints moving IoU, precision and
 recall per checkpoint and threshold, then the mean over checkpoints with the number of them each
 threshold helps and hurts against the argmax. Meant for the held-out training sequences: it
-refuses mini's 04, 05 and 07 (the measuring set).
+refuses the real mini folder (semantickitti-mini, the measuring set).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 import numpy as np
-
-from streammos_jax.evaluation.real_table import MINI_SEQUENCES
 
 THRESHOLDS = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
 
@@ -68,6 +67,15 @@ def markdown(results: dict, summ: dict) -> str:
   return "\n".join(lines)
 
 
+def is_mini(root: str) -> bool:
+  """Whether `root` is the real mini folder (by name, or the shared one)."""
+  if os.path.basename(os.path.normpath(root)) == "semantickitti-mini":
+    return True
+  shared = os.environ.get("STREAMMOS_SHARED")
+  mini = os.path.join(shared, "data", "semantickitti-mini") if shared else ""
+  return bool(mini) and os.path.isdir(root) and os.path.isdir(mini) and os.path.samefile(root, mini)
+
+
 def _thresholds(text: str) -> tuple[float, ...]:
   try:
     ts = tuple(float(x) for x in text.split(",") if x.strip())
@@ -89,9 +97,9 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--json", default=None)
   args = p.parse_args(argv)
   seqs = [s.strip() for s in args.sequences.split(",") if s.strip()]
-  if set(seqs) & set(MINI_SEQUENCES):
-    print(f"error: --sequences {args.sequences}: {', '.join(sorted(set(seqs) & set(MINI_SEQUENCES)))} "
-          f"is the measuring set (mini); choose the threshold on held-out training sequences", file=sys.stderr)
+  if is_mini(args.data_root):
+    print(f"error: --data-root {args.data_root}: the real mini set is for measuring only; choose the "
+          f"threshold on held-out training sequences (semantickitti-train 01,10)", file=sys.stderr)
     return 2
   from streammos_jax.data.frames import kitti_frames
   from streammos_jax.errors import CheckpointError
