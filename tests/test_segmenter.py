@@ -263,21 +263,21 @@ def test_moving_threshold_in_the_segmenter_and_not_in_validation(seg_parts, tiny
   config, variables = seg_parts
   frames = _frames(tiny_root, ["00"])
   plain = Segmenter(config, variables, variants=("raw", "V"))
-  strict = config.copy_and_resolve_references()
-  with strict.unlocked():
-    strict.eval.moving_threshold = 0.1
-  high = Segmenter(strict, variables, variants=("raw", "V"))
+  loose = config.copy_and_resolve_references()
+  with loose.unlocked():
+    loose.eval.moving_threshold = 0.1
+  low = Segmenter(loose, variables, variants=("raw", "V"))
   changed = 0
   for f in frames:
     a = plain(f.points_Nx4, f.pose_4x4)
     want = plain.last.prediction.raw_N.copy()
     threshold_moving(plain.last.prediction.probs_Nx3, want, 0.1)
-    b = high(f.points_Nx4, f.pose_4x4)
+    b = low(f.points_Nx4, f.pose_4x4)
     np.testing.assert_array_equal(b["raw"], want)
     changed += int((a["raw"] != b["raw"]).sum())
     assert ((a["raw"] == 2) <= (b["raw"] == 2)).all()   # a lower bar: never fewer moving points
   assert changed > 0, "the tiny model gave no point a share of p(moving) between 0.1 and 0.5"
-  assert stream_metrics(strict, variables, frames, "val") == stream_metrics(config, variables, frames, "val")
+  assert stream_metrics(loose, variables, frames, "val") == stream_metrics(config, variables, frames, "val")
   bad = config.copy_and_resolve_references()
   with bad.unlocked():
     bad.eval.moving_threshold = 1.0

@@ -46,11 +46,12 @@ def sweep(seg, frames, thresholds=THRESHOLDS) -> dict[float, dict[str, float]]:
 
 
 def summary(results: dict[str, dict[float, dict]]) -> dict[float, dict]:
-  """Per threshold: mean and worst IoU over checkpoints, and how many it helps / hurts vs 0.5."""
+  """Per threshold: mean and worst IoU over checkpoints, and how many it helps / hurts vs 0.5
+  (every result holds 0.5, the argmax)."""
   out = {}
+  base = np.array([r[0.5]["iou"] for r in results.values()])
   for t in next(iter(results.values())):
     ious = np.array([r[t]["iou"] for r in results.values()])
-    base = np.array([r[0.5]["iou"] for r in results.values()]) if all(0.5 in r for r in results.values()) else ious
     out[t] = {"mean": float(ious.mean()), "worst": float(ious.min()),
               "better": int((ious > base).sum()), "worse": int((ious < base).sum())}
   return out

@@ -4,8 +4,9 @@ The selection set chooses the best checkpoint (stage 1: moving IoU, stage 2: mov
 watched set is only reported (configs/kitti_real.py selects on held-out real scans and watches
 simulated val 04). Each set reports moving IoU, precision and recall of the raw network, streamed
 with its memory carried, no TTA, labelled by the argmax (`eval.moving_threshold` is a test-time
-setting, chosen after training on the chosen checkpoint). A fine-tune also validates its starting model (step 0), so that
-the collapse check below has a reference and the start itself stays a candidate checkpoint.
+setting, chosen after training on the chosen checkpoint). A fine-tune also validates its
+starting model (step 0), so that the collapse check below has a reference and the start itself
+stays a candidate checkpoint.
 """
 from __future__ import annotations
 
