@@ -127,6 +127,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.train.eval_every_steps = 0        # also validate every N steps (0: only per eval_every_epochs)
   c.train.validate_start = True       # a fine-tune (init_from, stage 2) validates its starting model
   c.train.collapse_ratio = 1.0 / 3.0  # warn when val moving recall ends below this share of the start's
+  c.train.select_checkpoint = "best"  # best: the val set chooses; last: the last step (val reported only)
   c.train.keep_checkpoints = 2
 
   c.stage2 = ml_collections.ConfigDict()

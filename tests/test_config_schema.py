@@ -137,6 +137,21 @@ def test_a_checkpoint_from_before_moving_threshold_keeps_the_argmax(tmp_path, ca
   assert "added eval.moving_threshold=0.5 (the code before the key)" in capsys.readouterr().err
 
 
+def test_select_checkpoint_upgrades_to_best_and_refuses_other_words(tmp_path, capsys):
+  """A checkpoint saved before train.select_checkpoint chose on its val set ('best'); any word
+  but best / last stops in one line."""
+  from streammos_jax.checkpoint import store
+  assert config_lib.load_config("kitti_real_all6").train.select_checkpoint == "last"
+  assert config_lib.load_config("kitti_real").train.select_checkpoint == "best"
+  saved = config_lib.load_config("kitti_real_all6").to_dict()
+  del saved["train"]["select_checkpoint"]
+  (tmp_path / "config.json").write_text(json.dumps(saved))
+  assert store.read_config(str(tmp_path)).train.select_checkpoint == "best"
+  assert "added train.select_checkpoint='best' (the code before the key)" in capsys.readouterr().err
+  with pytest.raises(ConfigError, match="train.select_checkpoint"):
+    config_lib.apply_overrides(config_lib.load_config("tiny"), ["train.select_checkpoint=first"])
+
+
 def test_shared_data_paths_come_from_one_variable(monkeypatch, tmp_path):
   c = config_lib.load_config("kitti_real")
   assert c.data.root == "$STREAMMOS_SHARED/data/semantickitti-train"

@@ -51,6 +51,25 @@ def test_recipe_trains_on_four_sequences_and_selects_on_two_held_out(tiny_root):
   assert kinds == {"person", "two_wheeler", "vehicle"} and len(bank.external) == 63
 
 
+@needs_bank
+def test_the_all_six_variant_trains_on_every_sequence_and_only_watches_01_and_10(tiny_root):
+  from configs import kitti_real_all6
+  c = kitti_real_all6.get_config()
+  c.data.root = c.data.val_root = TRAIN_ROOT
+  c.data.mix_root = c.data.watch_root = tiny_root
+  c.data.mix_sequences, c.data.watch_sequences = ("00", "01"), ("02",)
+  c.data.augment.instance_bank = BANK
+  data = open_training_data(c, stage=1)
+  assert data.train.primary.sequences == ["00", "01", "02", "03", "06", "10"]
+  assert data.train.primary.num_train_samples == 48
+  assert {s.prefix: s.sequences for s in data.validation_sets}["val"] == ("01", "10")
+  assert any("(01, 10), reported only; the last checkpoint is the one used" in line for line in data.lines)
+  assert not any("selects the best checkpoint" in line for line in data.lines)
+  c.train.select_checkpoint = "best"      # the same overlap may not choose the checkpoint
+  with pytest.raises(DataError, match=r"sequence\(s\) 01, 10 are in both .* train\.select_checkpoint='last' only watches"):
+    open_training_data(c, stage=1)
+
+
 @needs_train
 def test_a_held_out_sequence_that_is_absent_or_trained_on_stops_in_one_line(tiny_root):
   c = recipe(tiny_root)
@@ -383,6 +402,28 @@ def test_fine_tune_validates_its_start_keeps_it_a_candidate_and_warns(stage1_wor
     train(c, str(tmp_path / "other"), stage=1, progress=False)
 
 
+@pytest.mark.slow
+def test_select_last_validates_a_trained_on_sequence_and_keeps_the_last_step(stage1_workdir, tiny_root, tmp_path):
+  """train.select_checkpoint='last': validation still runs (the collapse warning's input) on a
+  sequence also trained on, no best checkpoint is written, and loading takes the last step."""
+  import json
+  from helpers import tiny_train_config
+  from streammos_jax.checkpoint import store
+  from streammos_jax.training.train_loop import train
+  c = tiny_train_config(tiny_root, 3)
+  c.train.init_from = stage1_workdir
+  c.train.eval_every_steps = 2
+  c.train.select_checkpoint = "last"
+  c.data.val_sequences = ("01",)        # trained on too: allowed, it is only watched
+  summary = train(c, str(tmp_path), stage=1, progress=False)
+  rows = [json.loads(line) for line in open(tmp_path / "metrics_stage1.jsonl")]
+  assert [r["step"] for r in rows if "val_moving_iou" in r] == [0, 2, 3]
+  assert summary["best_step"] is None and summary["start_val"] is not None
+  best_dir = tmp_path / "stage1" / "best"
+  assert not best_dir.is_dir() or not [s for s in os.listdir(best_dir) if s.isdigit()]
+  assert store.find_stage_dir(str(tmp_path)) == (1, os.path.join(str(tmp_path), "stage1", "latest", "3"))
+
+
 def test_threshold_sweep_matches_validation_at_the_argmax_and_refuses_mini(stage1_workdir, tiny_root, tmp_path, capsys):
   """At 0.5 the sweep is the in-training validation's number; the summary counts known answers;
   mini's sequences are refused in one line."""
@@ -411,6 +452,14 @@ def test_threshold_sweep_matches_validation_at_the_argmax_and_refuses_mini(stage
                                "--thresholds", "0.7", "--json", out_json]) == 0
   assert "| **mean** |" in capsys.readouterr().out
   with open(out_json) as f:
-    assert sorted(json.load(f)["summary"]) == ["0.5", "0.7"]
+    plain = json.load(f)
+  assert sorted(plain["summary"]) == ["0.5", "0.7"]
+  assert threshold_sweep.main([stage1_workdir, "--data-root", tiny_root, "--sequences", "00",
+                               "--thresholds", "0.7", "--tta", "--json", out_json]) == 0
+  with open(out_json) as f:
+    flipped = json.load(f)["results"][stage1_workdir]
+  want_tta = threshold_sweep.sweep(Segmenter(config, variables, tta=True, variants=("raw",)), frames, (0.5, 0.7))
+  assert flipped["0.7"]["iou"] == pytest.approx(want_tta[0.7]["iou"])
+  assert flipped["0.5"]["precision"] != plain["results"][stage1_workdir]["0.5"]["precision"]   # the flips ran
   with pytest.raises(SystemExit):
     threshold_sweep.main([stage1_workdir, "--data-root", tiny_root, "--thresholds", "1.5"])

@@ -39,6 +39,7 @@ RENAMED = {
 INTRODUCED = {
     "data.frame_step": 1,
     "eval.moving_threshold": 0.5,   # the argmax, as before the key
+    "train.select_checkpoint": "best",
 }
 
 

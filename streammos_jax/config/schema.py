@@ -232,6 +232,7 @@ SCHEMA: dict[str, Kind] = {
     "train.eval_every_steps": INT,
     "train.validate_start": BOOL,
     "train.collapse_ratio": FLOAT,
+    "train.select_checkpoint": Choice("best", "last"),
     "train.keep_checkpoints": INT,
     "stage2.epochs": FLOAT,
     "stage2.batch_size": INT,

@@ -20,7 +20,7 @@ from streammos_jax.data.dataset import SemanticKittiSequences
 @dataclasses.dataclass
 class ValidationSet:
   """Frames of `root/sequences/<seq>` validated in training under metric names `<prefix>_...`."""
-  prefix: str          # "val" (selects the best checkpoint) | "watch" (reported only)
+  prefix: str          # "val" (selects the best checkpoint, train.select_checkpoint) | "watch" (reported only)
   root: str
   sequences: tuple[str, ...]
   max_frames: int = -1
@@ -134,14 +134,17 @@ def first_moving_frame(ds: SemanticKittiSequences) -> tuple[str, int] | None:
   return None
 
 
-def _check_split(data, train_seqs: list[str], val_seqs: list[str], val_root: str) -> None:
-  """A held-out validation sequence that is also trained on defeats the split: one line."""
+def _check_split(data, train_seqs: list[str], val_seqs: list[str], val_root: str,
+                 selects: bool = True) -> None:
+  """A validation sequence that is also trained on defeats the split when it chooses the
+  checkpoint (`train.select_checkpoint` 'best'): one line. With 'last' it is only watched."""
   same_root = os.path.abspath(val_root) == os.path.abspath(data.root)
   both = sorted(set(train_seqs) & set(val_seqs)) if same_root else []
-  if both:
+  if both and selects:
     raise kitti_io.DataError(f"{os.path.join(data.root, 'sequences')}: sequence(s) {', '.join(both)} "
                              "are in both data.train_sequences and data.val_sequences (a held-out split "
-                             "must not train on its validation scans)")
+                             "must not train on its validation scans; train.select_checkpoint='last' "
+                             "only watches them)")
 
 
 def validation_sets(config, val_root: str, val_seqs: list[str], policy: str) -> tuple[list, list[str]]:
@@ -156,8 +159,10 @@ def validation_sets(config, val_root: str, val_seqs: list[str], policy: str) -> 
     if seqs:
       sets.append(ValidationSet("watch", watch, tuple(seqs), int(config.train.val_frames)))
   for s in sets:
+    chooses = s.prefix == "val" and selects_best(config)
     lines.append(f"validation '{s.prefix}': {s.root} ({', '.join(s.sequences)})"
-                 + (" selects the best checkpoint" if s.prefix == "val" else ", reported only"))
+                 + (" selects the best checkpoint" if chooses else ", reported only")
+                 + ("; the last checkpoint is the one used" if s.prefix == "val" and not chooses else ""))
   return sets, lines
 
 
@@ -193,7 +198,7 @@ def open_training_data(config, stage: int) -> TrainingData:
     train = mixed
   val_root = split_root(config, "val")
   val_seqs, line = present_sequences(val_root, data.val_sequences, "val", policy)
-  _check_split(data, seqs, val_seqs, val_root)
+  _check_split(data, seqs, val_seqs, val_root, selects_best(config))
   val = None
   if val_seqs:
     val = SemanticKittiSequences(val_root, val_seqs, _with_root(config, val_root))
@@ -204,6 +209,11 @@ def open_training_data(config, stage: int) -> TrainingData:
   sets, set_lines = validation_sets(config, val_root, val_seqs, policy)
   train_bank_check(train, config)
   return TrainingData(train, val, lines + set_lines, sets)
+
+
+def selects_best(config) -> bool:
+  """Whether the val set chooses the checkpoint (`train.select_checkpoint`), else the last step's."""
+  return config.train.get("select_checkpoint", "best") == "best"
 
 
 def train_bank_check(train, config) -> None:

@@ -2,10 +2,10 @@
 
     python -m streammos_jax.experiments.threshold_sweep runs/recipe/ckpt_s0 [W ...] \\
         --data-root $STREAMMOS_SHARED/data/semantickitti-train --sequences 01,10 \\
-        [--thresholds 0.3,0.4,0.5,0.6,0.7,0.8,0.9,0.95] [--json sweep.json]
+        [--thresholds 0.3,0.4,0.5,0.6,0.7,0.8,0.9,0.95] [--tta] [--json sweep.json]
 
-Streams each checkpoint once over the sequences (raw labels, memory carried, no TTA, as the
-in-training validation does), relabels every scan at each threshold (a point is moving when
+Streams each checkpoint once over the sequences (raw labels, memory carried; without TTA, as the
+in-training validation does, unless `--tta` asks for the four flips), relabels every scan at each threshold (a point is moving when
 p(moving) / (p(static) + p(moving)) > t; 0.5 is the argmax) and prints moving IoU, precision and
 recall per checkpoint and threshold, then the mean over checkpoints with the number of them each
 threshold helps and hurts against the argmax. Meant for the held-out training sequences: it
@@ -95,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--data-root", required=True, help="a SemanticKITTI folder of held-out labelled scans")
   p.add_argument("--sequences", default="01,10")
   p.add_argument("--thresholds", type=_thresholds, default=THRESHOLDS)
+  p.add_argument("--tta", action=argparse.BooleanOptionalAction, default=False,
+                 help="4-flip test-time augmentation (default: off, as the in-training validation)")
   p.add_argument("--json", default=None)
   args = p.parse_args(argv)
   seqs = [s.strip() for s in args.sequences.split(",") if s.strip()]
@@ -110,7 +112,8 @@ def main(argv: list[str] | None = None) -> int:
   try:
     frames = list(kitti_frames(args.data_root, seqs))
     for ckpt in args.checkpoints:
-      seg = Segmenter.from_checkpoint(ckpt, stage=args.stage, variants=("raw",), moving_threshold=0.5)
+      seg = Segmenter.from_checkpoint(ckpt, stage=args.stage, variants=("raw",), moving_threshold=0.5,
+                                    tta=args.tta)
       results[ckpt] = sweep(seg, frames, thresholds)
       print(f"{ckpt}: " + ", ".join(f"{t}: {100 * r['iou']:.2f}" for t, r in results[ckpt].items()),
             file=sys.stderr, flush=True)

@@ -13,7 +13,7 @@ from tqdm import tqdm
 from streammos_jax.checkpoint import store as ckpt_lib
 from streammos_jax.config import resolve_folders, stage_config, validate
 from streammos_jax.data.loader import TrainLoader
-from streammos_jax.data.training_data import open_training_data
+from streammos_jax.data.training_data import open_training_data, selects_best
 from streammos_jax.errors import TrainingError
 from streammos_jax.synthetic.simulate import ensure_generated
 from streammos_jax.training import optim
@@ -96,6 +96,7 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
                        **epoch_kw)
   validator = Validator(config, data.validation_sets)
   metric = selection_metric(stage)
+  selects = selects_best(config)   # 'last': validation is watched, the last step is the one used
   best_iou, best_step, last_iou, start_val, last_val = -1.0, None, None, None, None
 
   def validate_now(at_step: int) -> dict:
@@ -113,9 +114,10 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
     if validator and fine_tune and start_step == 0 and config.train.validate_start:
       # The starting model: the collapse check's reference, and itself a candidate checkpoint.
       start_val = validate_now(0)
-      best_iou, best_step = start_val.get(metric, -1.0), 0
+      if selects:
+        best_iou, best_step = start_val.get(metric, -1.0), 0
       ckpts.save(state, {"step": 0, "stage": stage, "epoch": 0.0, "config_name": config.name},
-                 val_iou=start_val.get(metric))
+                 val_iou=start_val.get(metric) if selects else None)
     elif start_step > 0:
       start_val = validation_at(writer.path, 0)   # a resumed fine-tune: its step-0 validation, if any
     batches = iter(loader)
@@ -145,11 +147,11 @@ def train(config, workdir: str, stage: int = 1, progress: bool = True) -> dict:
       if val_due:
         last_val = validate_now(step)
         last_iou = last_val[metric]
-        if last_iou > best_iou:
+        if selects and last_iou > best_iou:
           best_iou, best_step = last_iou, step
       if val_due or is_last or step % config.train.checkpoint_every == 0:
         ckpts.save(state, {"step": step, "stage": stage, "epoch": step / steps_per_epoch,
-                           "config_name": config.name}, val_iou=last_iou if val_due else None)
+                           "config_name": config.name}, val_iou=last_iou if val_due and selects else None)
     warning = collapse_warning(start_val, last_val, float(config.train.collapse_ratio), step, best_step)
     if warning:
       bar.write(warning)
