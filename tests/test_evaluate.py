@@ -92,6 +92,9 @@ def test_bad_inputs_give_one_line_errors(trained, tiny_root, tmp_path):
   _one_line_error(run_cli(["evaluate.py", "--checkpoint", trained, "--data-root", root, "--sequences", "01"]),
                   "poses.txt")
   _one_line_error(run_cli(["evaluate.py", "--checkpoint", trained, "--set", "eval.nope=3"]), "eval.nope")
+  # A --set that changes the network's shapes (the grid sizes the memory embedding).
+  _one_line_error(run_cli(["evaluate.py", "--checkpoint", trained, "--set", "grid.bev_size=128"]),
+                  "with --set grid.bev_size=128 at ['params']['memory_embedding']")
 
 
 @pytest.mark.slow

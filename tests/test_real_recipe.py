@@ -361,6 +361,16 @@ def test_paste_probe_scores_each_pasted_kind_known_answer():
   assert paste_probe.parse_ways("all") == paste_probe.WAYS
   with pytest.raises(ValueError, match="nowhere:shadow"):
     paste_probe.parse_ways("nowhere:shadow")
+  assert paste_probe.parse_kinds("all") is None
+  assert paste_probe.parse_kinds("person, vehicle") == ("person", "vehicle")
+  for bad in ("", "persons", "person,bus"):
+    with pytest.raises(ValueError, match="--kinds"):
+      paste_probe.parse_kinds(bad)
+  frames = [Frame("01", i, np.full((3 + i, 4), i, np.float32), np.eye(4) * (i + 1), None, f"{i:06d}")
+            for i in range(3)]
+  held = paste_probe.held_sensor(frames)
+  assert [(f.idx, f.name) for f in held] == [(0, "000000"), (1, "000001"), (2, "000002")]
+  assert all(f.points_Nx4 is frames[-1].points_Nx4 and (f.pose_4x4 == frames[-1].pose_4x4).all() for f in held)
   assert paste_probe.parse_speeds("1,1.2,0.5") == (1.0, 1.2, 0.5)
   for bad in ("1,2", "1,x,2", "1,-1,2", "1,nan,2"):
     with pytest.raises(ValueError, match="three non-negative"):

@@ -7,26 +7,32 @@ import jax
 import numpy as np
 
 from streammos_jax.checkpoint import store as ckpt_lib
-from streammos_jax.config import load_config, stage_config
+from streammos_jax.config import apply_overrides, load_config, stage_config
 from streammos_jax.model import streammos as model
 
 
-def load_model(checkpoint: str, config_path: str | None = None, stage: int | None = None):
+def load_model(checkpoint: str, config_path: str | None = None, stage: int | None = None,
+               overrides=()):
   """(config, variables, stage, step_dir) of the best (else latest) checkpoint under `checkpoint`.
 
-  The config is the checkpoint's own unless `config_path` names another, which must then describe
-  the same network (same parameter shapes), or a one-line CheckpointError says where they differ.
+  The config is the checkpoint's own unless `config_path` names another, with `overrides`
+  ("KEY=VALUE", a command's --set) applied; it must then describe the same network (same
+  parameter shapes), or a one-line CheckpointError says where they differ.
   """
   if not os.path.isdir(checkpoint):
     raise ckpt_lib.CheckpointError(f"{checkpoint}: checkpoint folder not found")
   stage, step_dir = ckpt_lib.find_stage_dir(checkpoint, prefer_stage=stage)
   config = load_config(config_path) if config_path else ckpt_lib.read_config(checkpoint, stage)
   config = stage_config(config, stage)
+  overrides = list(overrides)
+  if overrides:
+    apply_overrides(config, overrides)
   raw, _ = ckpt_lib.restore_raw(step_dir)
   expected = jax.eval_shape(lambda r: model.init_variables(config, r, model.example_window(config)),
                             jax.random.PRNGKey(0))
   variables = {"params": raw["params"], "batch_stats": raw.get("batch_stats", {})}
-  _check_shapes(expected, variables, step_dir, config_path or os.path.join(checkpoint, "config.json"))
+  name = config_path or os.path.join(checkpoint, "config.json")
+  _check_shapes(expected, variables, step_dir, f"{name} with --set {' '.join(overrides)}" if overrides else name)
   return config, variables, stage, step_dir
 
 
@@ -39,4 +45,4 @@ def _check_shapes(expected, got, step_dir: str, config_name: str) -> None:
       raise ckpt_lib.CheckpointError(
           f"{step_dir}: checkpoint does not match config {config_name} at {key} "
           f"(checkpoint {have.get(key, 'missing')}, config {exp.get(key, 'missing')}): "
-          f"a checkpoint from another config")
+          f"a checkpoint from another config, or a --set that changes the network")

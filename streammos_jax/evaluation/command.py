@@ -4,7 +4,7 @@ from __future__ import annotations
 from typing import Sequence
 
 from streammos_jax.checkpoint.loading import load_model
-from streammos_jax.config import apply_overrides, resolve_folders
+from streammos_jax.config import resolve_folders
 from streammos_jax.data.frames import kitti_frames
 from streammos_jax.data.training_data import split_root
 from streammos_jax.evaluation.run import evaluate
@@ -17,8 +17,7 @@ def run_evaluation(checkpoint: str, *, config_path: str | None = None, stage: in
                    split: str | None = None, out_dir: str | None = None, render_dir: str | None = None,
                    tta: bool | None = None, max_frames: int = -1, progress: bool = True) -> dict:
   """The result of `evaluation.run.evaluate` plus where it came from (checkpoint, stage, data)."""
-  config, variables, stage, step_dir = load_model(checkpoint, config_path, stage)
-  apply_overrides(config, list(sets))
+  config, variables, stage, step_dir = load_model(checkpoint, config_path, stage, sets)
   if not data_root:
     resolve_folders(config)
   if sequences:

@@ -275,11 +275,10 @@ def main(argv: list[str] | None = None) -> int:
     variables, predictor, stage, step_dir = None, None, None, None
     if args.checkpoint is not None and not (args.baseline and args.config):
       from streammos_jax.checkpoint.loading import load_model
-      config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage)
+      config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage, args.set)
     else:
       from streammos_jax.config import load_config
-      config = load_config(args.config or "small")
-    apply_overrides(config, args.set)
+      config = apply_overrides(load_config(args.config or "small"), args.set)
     if args.baseline:
       from streammos_jax.evaluation.baseline import BaselinePredictor
       config.model.head2 = False   # no movable head: raw and V only

@@ -23,7 +23,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from streammos_jax.checkpoint.loading import load_model
-from streammos_jax.config import apply_overrides
 from streammos_jax.data.dataset import SemanticKittiSequences
 from streammos_jax.data.frames import kitti_frames
 from streammos_jax.evaluation.run import evaluate
@@ -205,8 +204,8 @@ def run(checkpoint: str, out_dir: str, overrides: Sequence[str] = (), split: str
         ks: Sequence[int] = range(1, 17), reset_ks: Sequence[int] = (1, 2, 4, 8, 16, -1), num_targets: int = 8,
         stage: int | None = None, max_frames: int = -1, progress: bool = True) -> dict:
   """Both probes on a trained model folder; writes memory_probe.json / .md and the PNGs to out_dir."""
-  config, variables, stage, step_dir = load_model(resolve_checkpoint(checkpoint), stage=stage)
-  apply_overrides(config, list(overrides))
+  config, variables, stage, step_dir = load_model(resolve_checkpoint(checkpoint), stage=stage,
+                                                  overrides=overrides)
   ensure_generated(config)
   seqs = list(config.data[f"{split}_sequences"])
   seq = seq or seqs[0]

@@ -299,12 +299,11 @@ def run(checkpoint: str, out_dir: str, overrides: Sequence[str] = (), split: str
   `donor_split` lends the other-sequence memory), the attention probe on `attention_frames` frames
   of the split's first sequence; writes memory_swap.json / .md to out_dir."""
   from streammos_jax.checkpoint.loading import load_model
-  from streammos_jax.config import apply_overrides
   from streammos_jax.data.dataset import SemanticKittiSequences
   from streammos_jax.experiments.memory_probe import resolve_checkpoint
   from streammos_jax.synthetic.simulate import ensure_generated
-  config, variables, stage, step_dir = load_model(resolve_checkpoint(checkpoint), stage=stage)
-  apply_overrides(config, list(overrides))
+  config, variables, stage, step_dir = load_model(resolve_checkpoint(checkpoint), stage=stage,
+                                                  overrides=overrides)
   ensure_generated(config)
   seqs = list(config.data[f"{split}_sequences"])
   donors = list(config.data[f"{donor_split}_sequences"])

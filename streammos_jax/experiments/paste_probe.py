@@ -15,6 +15,11 @@ points, recall of the pasted moving points, precision and moving IoU over all po
 that finds pasted movers far more often than real ones, or far more often with a shadow, has
 learned the paste. The sequences must be ones the model did not train on (the held-out split
 of configs/kitti_real.py); real mini is for measuring only and is refused.
+
+`--kinds person` pastes only that kind (e.g. walkers: `--kinds person --min-speeds 2,2,1.0
+--max-speeds 15,8,1.6`); `--hold-scan` replaces every scan by the newest one, a sensor that does
+not move, so that only the pastes move (the real movers then stand still: their recall means
+nothing there).
 """
 from __future__ import annotations
 
@@ -30,6 +35,8 @@ from streammos_jax.evaluation.real_table import MINI_SEQUENCES
 
 WAYS = (("same_range", True), ("same_range", False), ("anywhere", True), ("anywhere", False))
 KIND_OF_MOVING = {252: "vehicle", 253: "two_wheeler", 254: "person"}   # the labels pastes carry
+BANK_CLASSES = {"vehicle": ("Car", "Van", "Truck"), "two_wheeler": ("Cyclist",),
+                "person": ("Pedestrian", "Person_sitting")}   # instance-bank classes of each kind
 SHADOW_RV = (64, 2048)
 
 
@@ -55,6 +62,24 @@ def parse_ways(text: str) -> tuple:
       raise ValueError(f"--ways: '{item}' is not one of same_range|anywhere : shadow|none")
     out.append(way)
   return tuple(out)
+
+
+def parse_kinds(text: str) -> tuple[str, ...] | None:
+  """'all' -> None (every kind), else a subset of vehicle, two_wheeler, person."""
+  if text == "all":
+    return None
+  kinds = tuple(k.strip() for k in text.split(",") if k.strip())
+  bad = [k for k in kinds if k not in BANK_CLASSES]
+  if not kinds or bad:
+    raise ValueError(f"--kinds '{text}': expected 'all' or some of {', '.join(BANK_CLASSES)}")
+  return kinds
+
+
+def held_sensor(frames: list) -> list:
+  """Every frame replaced by the newest scan (its points, pose and labels; the frame's own index
+  and name kept): a sensor that does not move over a static scene."""
+  ref = frames[-1]
+  return [dataclasses.replace(ref, idx=f.idx, name=f.name) for f in frames]
 
 
 def parse_speeds(text: str) -> tuple[float, float, float]:
@@ -120,15 +145,18 @@ def score(seg, frames: list) -> dict:
 
 
 def probe(config, variables, root: str, sequences: list[str], bank_dir: str, seed: int = 0,
-          num_objects: int = 8, ways: tuple = WAYS, speeds: tuple = (PROBE_MIN_SPEED, PROBE_MAX_SPEED)) -> dict:
-  """{way: {sequence: score}} for each of `ways` (same objects and draws in each)."""
+          num_objects: int = 8, ways: tuple = WAYS, speeds: tuple = (PROBE_MIN_SPEED, PROBE_MAX_SPEED),
+          kinds: tuple[str, ...] | None = None, hold_scan: bool = False) -> dict:
+  """{way: {sequence: score}} for each of `ways` (same objects and draws in each); `kinds`: the
+  pasted kinds (None: all); `hold_scan`: the sensor held still (`held_sensor`)."""
   from streammos_jax.data import augment
   from streammos_jax.data.frames import kitti_frames
   from streammos_jax.data.instance_bank import load_instance_bank
   from streammos_jax.segment import Segmenter
   from streammos_jax.segment.network import make_eval_step
   aug = config.data.augment
-  bank = augment.ObjectBank([], load_instance_bank(bank_dir, int(aug.copy_paste_min_points)))
+  classes = None if kinds is None else tuple(c for k in kinds for c in BANK_CLASSES[k])
+  bank = augment.ObjectBank([], load_instance_bank(bank_dir, int(aug.copy_paste_min_points), classes))
   step_fn = make_eval_step(config)
   result = {}
   for seq in sequences:
@@ -136,6 +164,8 @@ def probe(config, variables, root: str, sequences: list[str], bank_dir: str, see
     finite = [np.all(np.isfinite(f.points_Nx4), axis=1) for f in frames]
     frames = [dataclasses.replace(f, points_Nx4=f.points_Nx4[k], labels_N=f.labels_N[k])
               for f, k in zip(frames, finite)]
+    if hold_scan:
+      frames = held_sensor(frames)
     ref = frames[-1]
     span = (len(frames) - 1) * float(aug.copy_paste_frame_dt)
     for placement, shadow in ways:
@@ -180,18 +210,22 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--min-speeds", default=",".join(map(str, PROBE_MIN_SPEED)),
                  help="m/s of vehicle, two-wheeler, person pastes: the lower end of |v|")
   p.add_argument("--max-speeds", default=",".join(map(str, PROBE_MAX_SPEED)), help="... and the upper end")
+  p.add_argument("--kinds", default="all", help="'all', or the pasted kinds, e.g. 'person'")
+  p.add_argument("--hold-scan", action="store_true",
+                 help="every scan replaced by the newest: a sensor that does not move")
   p.add_argument("--json", default="")
   p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                  help="override a value of the checkpoint's config, e.g. --set data.frame_step=2")
   args = p.parse_args(argv)
   from streammos_jax.checkpoint.loading import load_model
-  from streammos_jax.config import apply_overrides, resolve_folders
+  from streammos_jax.config import resolve_folders
   from streammos_jax.config.paths import shared_data
   from streammos_jax.errors import CheckpointError, ConfigError, DataError
   seqs = [s.strip() for s in args.sequences.split(",") if s.strip()]
   try:
     ways = parse_ways(args.ways)
     speeds = tuple(parse_speeds(t) for t in (args.min_speeds, args.max_speeds))
+    kinds = parse_kinds(args.kinds)
     if any(lo > hi for lo, hi in zip(*speeds)):
       raise ValueError("a --min-speeds value is above its --max-speeds value")
   except ValueError as e:
@@ -202,11 +236,11 @@ def main(argv: list[str] | None = None) -> int:
           file=sys.stderr)
     return 1
   try:
-    config, variables, _, _ = load_model(args.checkpoint, None, args.stage)
-    config = apply_overrides(config, list(args.set))
+    config, variables, _, _ = load_model(args.checkpoint, None, args.stage, args.set)
     bank = args.bank or resolve_folders(config).data.augment.instance_bank or shared_data(
         "kitti-instances", "--bank")
-    result = probe(config, variables, args.data_root, seqs, bank, args.seed, args.objects, ways, speeds)
+    result = probe(config, variables, args.data_root, seqs, bank, args.seed, args.objects, ways, speeds,
+                   kinds, args.hold_scan)
   except (CheckpointError, ConfigError, DataError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 1

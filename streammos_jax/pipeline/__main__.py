@@ -93,11 +93,11 @@ def main(argv: list[str] | None = None) -> int:
                                f"not one (.bag, .db3, .mcap or a folder with metadata.yaml)")
       folder = open_folder(args.scans)
     check_write_bag(folder, args.write_bag)
-    config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage)
+    config, variables, stage, step_dir = load_model(args.checkpoint, args.config, args.stage, args.set)
     if args.realtime:
       from streammos_jax.segment.segmenter import REALTIME
       config_lib.apply_overrides(config, [f"eval.{k}={v!r}" for k, v in REALTIME.items()], "--realtime")
-    config_lib.apply_overrides(config, args.set)
+      config_lib.apply_overrides(config, args.set)   # --set wins over the preset
     summary = run_pipeline(folder, config, variables, args.out,
                            config_name=str(config.name),
                            poses_mode=args.poses, write_static=args.write_static, rerun_path=args.rerun,
