@@ -213,7 +213,7 @@ def open_training_data(config, stage: int) -> TrainingData:
 
 def selects_best(config) -> bool:
   """Whether the val set chooses the checkpoint (`train.select_checkpoint`), else the last step's."""
-  return config.train.get("select_checkpoint", "best") == "best"
+  return config.train.select_checkpoint == "best"
 
 
 def train_bank_check(train, config) -> None:
