@@ -31,12 +31,13 @@ import sys
 
 import numpy as np
 
+from streammos_jax.data.instance_bank import CLASSES
 from streammos_jax.evaluation.real_table import MINI_SEQUENCES
 
 WAYS = (("same_range", True), ("same_range", False), ("anywhere", True), ("anywhere", False))
 KIND_OF_MOVING = {252: "vehicle", 253: "two_wheeler", 254: "person"}   # the labels pastes carry
-BANK_CLASSES = {"vehicle": ("Car", "Van", "Truck"), "two_wheeler": ("Cyclist",),
-                "person": ("Pedestrian", "Person_sitting")}   # instance-bank classes of each kind
+BANK_CLASSES = {kind: tuple(name for name, (_, k) in CLASSES.items() if k == kind)
+                for kind in KIND_OF_MOVING.values()}   # instance-bank classes of each pasted kind
 SHADOW_RV = (64, 2048)
 
 
