@@ -5,10 +5,10 @@
         [--thresholds 0.3,0.4,0.5,0.6,0.7,0.8,0.9,0.95] [--tta] [--json sweep.json]
 
 Streams each checkpoint once over the sequences (raw labels, memory carried; without TTA, as the
-in-training validation does, unless `--tta` asks for the four flips), relabels every scan at each threshold (a point is moving when
-p(moving) / (p(static) + p(moving)) > t; 0.5 is the argmax) and prints moving IoU, precision and
-recall per checkpoint and threshold, then the mean over checkpoints with the number of them each
-threshold helps and hurts against the argmax. Meant for the held-out training sequences: it
+in-training validation does, unless `--tta` asks for the four flips), relabels every scan at each
+threshold (a point is moving when p(moving) / (p(static) + p(moving)) > t; 0.5 is the argmax) and
+prints moving IoU, precision and recall per checkpoint and threshold, then the mean over
+checkpoints with the number of them each threshold helps and hurts against the argmax. Meant for the held-out training sequences: it
 refuses the real mini folder (semantickitti-mini, the measuring set).
 """
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """In-training validation: the selection set (`data.val_*`) and a watched set (`data.watch_*`).
 
-The selection set chooses the best checkpoint (stage 1: moving IoU, stage 2: movable IoU). The
-watched set is only reported (configs/kitti_real.py selects on held-out real scans and watches
-simulated val 04). Each set reports moving IoU, precision and recall of the raw network, streamed
+The selection set chooses the best checkpoint (stage 1: moving IoU, stage 2: movable IoU; with
+`train.select_checkpoint = "last"` it is only reported and the last step is used). The watched
+set is only reported (configs/kitti_real.py selects on held-out real scans and watches simulated
+val 04). Each set reports moving IoU, precision and recall of the raw network, streamed
 with its memory carried, no TTA, labelled by the argmax (`eval.moving_threshold` is a test-time
 setting, chosen after training on the chosen checkpoint). A fine-tune also validates its
 starting model (step 0), so that the collapse check below has a reference and the start itself
